@@ -10,6 +10,8 @@ fast:
   refine_radius: 2         # local matching offsets -R..R (1/4 px) around the coarse estimate
   refine_dilations: [1, 2] # one residual block per entry
   convex_factor: 2         # convex upsampling from 1/4 by 2 then bilinear x2 (4: convex all the way)
+  context_channels: 16     # 1/8 context propagation (fills textureless regions from their surroundings)
+  context_dilations: [1, 2, 4, 8]  # one residual block per entry; [] = no context stage
 leastereo:
   max_disp: 192            # multiple of 12; 192 = the published network
   filter_multiplier: 8

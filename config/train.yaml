@@ -17,6 +17,7 @@ coteach:
   mask_out_of_view: true    # drop pixels whose match x - d leaves the right image from L_ph
   occlusion: range       # range (range map, Wang et al. 2018) | lrcheck (left-right check)
   grad_clip: 1.0        # max gradient norm per network (null: off)
+  stage_weights: null   # supervised: loss weight per stage, coarse to fine, e.g. [0.5, 0.7, 1.0] (null: final only)
 schedule:
   epochs: 20            # T_max in epochs (used when steps is null)
   steps: null           # T_max in optimiser steps (wins over epochs)
@@ -68,10 +69,10 @@ init:
 seed: 0
 device: auto            # auto | cpu | cuda | cuda:N
 dataset:                # what the CLI (python -m cot_stereo_ros.train) trains on; train() takes datasets
-  source: synthetic     # synthetic (procedural scenes, data/synthetic.py) | a dataset folder path
+  source: synthetic     # synthetic (procedural scenes, data/synthetic.py) | a dataset folder | a list of folders
   layout: null          # folder layout (data.readers), null: detect
   pairs: 200            # synthetic: scenes in the training set
-  val_pairs: 8          # synthetic: held-out scenes (seed + 1); folder: the last N pairs, held out
+  val_pairs: 8          # synthetic: held-out scenes (seed + 1); folder(s): the last N pairs of the last one
   seed: 0               # synthetic scene seed
   domain: null          # synthetic domain preset (default | shifted)
   synthetic: null       # overrides of config/synthetic.yaml, e.g. "{render_scale: 0.5}"

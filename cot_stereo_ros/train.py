@@ -29,15 +29,21 @@ def build_datasets(ds_cfg: dict):
         train = SyntheticStereoDataset(int(ds_cfg["pairs"]), seed=int(ds_cfg["seed"]), **kw)
         val = SyntheticStereoDataset(int(ds_cfg["val_pairs"]), seed=int(ds_cfg["seed"]) + 1, **kw) if ds_cfg["val_pairs"] else None
         return train, val
+    from torch.utils.data import ConcatDataset
+
     from .data.datasets import FolderStereoDataset
 
-    if not Path(source).is_dir():
-        raise ConfigError(f"dataset.source {source!r} is neither 'synthetic' nor a dataset folder")
-    full = FolderStereoDataset(source, ds_cfg.get("layout"))
-    k = min(int(ds_cfg["val_pairs"] or 0), len(full) - 1)
-    if k <= 0:
-        return full, None
-    return Subset(full, range(len(full) - k)), Subset(full, range(len(full) - k, len(full)))
+    folders = [str(f) for f in ds_cfg["source"]] if isinstance(ds_cfg["source"], (list, tuple)) else [source]
+    for folder in folders:
+        if not Path(folder).is_dir():
+            raise ConfigError(f"dataset.source {folder!r} is neither 'synthetic' nor a dataset folder")
+    parts = [FolderStereoDataset(f, ds_cfg.get("layout")) for f in folders]
+    last = parts[-1]  # validation: the last N pairs of the last folder
+    k = min(int(ds_cfg["val_pairs"] or 0), len(last) - 1)
+    val = Subset(last, range(len(last) - k, len(last))) if k > 0 else None
+    if val is not None:
+        parts[-1] = Subset(last, range(len(last) - k))
+    return (parts[0] if len(parts) == 1 else ConcatDataset(parts)), val
 
 
 def main(argv: list[str] | None = None) -> int:

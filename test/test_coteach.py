@@ -179,3 +179,22 @@ def test_supervised_mode_needs_ground_truth():
     with pytest.raises(coteach.CoTeachError, match="ground-truth"):
         coteach.coteach_step([net], [torch.optim.Adam(net.parameters())], batch, 1.0,
                              coteach.CoTeachConfig(mode="supervised"), AugmentConfig(), torch.Generator())
+
+
+def test_supervised_stage_weights_supervise_every_stage():
+    ds = LayeredPairs(2)
+    batch = batch_of(ds, [0, 1])
+    net = small_nets(1)[0]
+    opt = torch.optim.SGD(net.parameters(), lr=0.0)  # lr 0: compare losses of the same weights
+    from cot_stereo_ros.training import losses
+
+    with torch.no_grad():
+        stages = net(batch["left"], batch["right"], all_stages=True)
+    per_stage = [float(losses.supervised_loss(s, batch["disp"], batch["valid"])) for s in stages]
+    assert len(stages) == 3 and len(set(round(v, 6) for v in per_stage)) > 1
+    gen = torch.Generator().manual_seed(0)
+    for weights, want in [(None, per_stage[-1]), ([0.0, 0.0, 1.0], per_stage[-1]),
+                          ([0.5, 0.7, 1.0], 0.5 * per_stage[0] + 0.7 * per_stage[1] + per_stage[2])]:
+        cfg = coteach.CoTeachConfig(mode="supervised", stage_weights=weights)
+        logs = coteach.coteach_step([net], [opt], batch, 0.3, cfg, AugmentConfig(), gen)
+        assert logs["loss"] == pytest.approx(want, rel=1e-5)

@@ -243,3 +243,48 @@ def test_fast_wiring_reaches_subpixel_epe():
         opt.step()
     after = epe()
     assert after < 1.0 and after < before / 3, (before, after)
+
+
+# -- layers and the fast backbone's stages ------------------------------------------------------
+
+def test_groupwise_correlation_matches_the_definition():
+    from cot_stereo_ros.models.layers import groupwise_correlation
+
+    g = torch.Generator().manual_seed(0)
+    b, c, h, w, levels, groups = 2, 12, 3, 9, 5, 3
+    fl, fr = torch.randn(b, c, h, w, generator=g), torch.randn(b, c, h, w, generator=g)
+    vol = groupwise_correlation(fl.contiguous(memory_format=torch.channels_last), fr, levels, groups)
+    assert vol.shape == (b * levels, groups, h, w)
+    for d in range(levels):
+        for k in range(groups):
+            ch = list(range(k, c, groups))  # interleaved groups
+            want = torch.zeros(b, h, w)
+            want[..., d:] = (fl[:, ch, :, d:] * fr[:, ch, :, : w - d]).sum(1)
+            assert torch.allclose(vol.view(b, levels, groups, h, w)[:, d, k], want, atol=1e-5)
+
+
+def test_context_stage_starts_as_the_identity():
+    with_ctx, without = small("fast", context_dilations=[1, 2]), small("fast", context_dilations=[])
+    missing = with_ctx.load_state_dict(without.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("ctx_") for k in missing)
+    left, right = pair(1, 40, 96)
+    with torch.no_grad():
+        assert torch.allclose(with_ctx.eval()(left, right), without.eval()(left, right), atol=1e-5)
+    with_ctx.train()
+    with_ctx(left, right).mean().backward()  # the zero output conv still receives a gradient
+    assert with_ctx.ctx_out.weight.grad.abs().sum() > 0
+
+
+def test_checkpoint_missing_a_later_option_rebuilds_the_old_network(tmp_path):
+    """A checkpoint written before the context stage existed has no ``context_dilations`` key:
+    it must rebuild without that stage (constructor default), not with models.yaml's."""
+    old = small("fast", context_dilations=[]).eval()
+    data = read_checkpoint(save_checkpoint(tmp_path / "old.pt", old))
+    for key in ("context_channels", "context_dilations"):
+        del data["config"][key]
+    torch.save(data, tmp_path / "legacy.pt")
+    m, _ = load_checkpoint(tmp_path / "legacy.pt")
+    assert not m.context
+    left, right = pair(1, 24, 48)
+    with torch.no_grad():
+        assert torch.equal(m(left, right), old(left, right))

@@ -178,3 +178,19 @@ def test_two_gloo_processes_under_torchrun_end_with_identical_weights(tmp_path):
     assert digests[0] == digests[1]
     state = trainer.load_state(tmp_path / "state.pt")
     assert state["step"] == 3 and len(state["nets"]) == 2
+
+
+def test_dataset_source_may_list_several_folders(tmp_path):
+    from cot_stereo_ros.data.readers import save_synthetic_folder
+    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.train import build_datasets
+
+    cfg = {"render_scale": 0.1}
+    a = save_synthetic_folder([render_pair(s, cfg) for s in (1, 2)], tmp_path / "a")
+    b = save_synthetic_folder([render_pair(s, cfg) for s in (3, 4, 5)], tmp_path / "b")
+    train, val = build_datasets({"source": [str(a), str(b)], "layout": None, "val_pairs": 1})
+    assert len(train) == 4 and len(val) == 1  # validation: the last pair of the last folder
+    seen = {float(train[i]["left"].sum()) for i in range(4)}
+    assert float(val[0]["left"].sum()) not in seen
+    with pytest.raises(Exception, match="nope"):
+        build_datasets({"source": [str(a), str(tmp_path / "nope")], "layout": None, "val_pairs": 1})

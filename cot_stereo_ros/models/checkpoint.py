@@ -157,7 +157,7 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 def model_from_checkpoint_dict(data: Mapping[str, Any], path: str | Path = "<checkpoint>") -> StereoModel:
     """Rebuild the network of a (validated) checkpoint dict and load its weights."""
     try:
-        model = build_model(data["backbone"], **data["config"])
+        model = build_model(data["backbone"], shipped=False, **data["config"])
     except ValueError as exc:
         raise CheckpointError(f"{path}: cannot rebuild backbone {data['backbone']!r}: {exc}") from None
     try:

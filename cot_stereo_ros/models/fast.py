@@ -79,12 +79,15 @@ class FastStereo(StereoModel):
                  agg_channels: Sequence[int] = (16, 16), match_channels: int = 16,
                  refine_channels: int = 16, refine_radius: int = 2,
                  refine_dilations: Sequence[int] = (1, 2), convex_factor: int = 2,
+                 context_channels: int = 16, context_dilations: Sequence[int] = (),
                  mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
         channels, agg_channels, refine_dilations = list(channels), list(agg_channels), list(refine_dilations)
+        context_dilations = list(context_dilations)
         super().__init__(dict(max_disp=max_disp, channels=channels, groups=groups, agg_channels=agg_channels,
                               match_channels=match_channels, refine_channels=refine_channels,
                               refine_radius=refine_radius, refine_dilations=refine_dilations,
-                              convex_factor=convex_factor, mean=list(mean), std=list(std)),
+                              convex_factor=convex_factor, context_channels=context_channels,
+                              context_dilations=context_dilations, mean=list(mean), std=list(std)),
                          max_disp, mean, std)
         if max_disp % 8 or max_disp < 16:
             raise ValueError(f"max_disp must be a multiple of 8 and >= 16, got {max_disp}")
@@ -112,6 +115,15 @@ class FastStereo(StereoModel):
         self.agg1 = nn.Sequential(conv_act(a8, a16, 3, 2), conv_act(a16, a16))
         self.agg_out = _zero(nn.Conv2d(a8, 1, 1))
         self.agg_out16 = _zero(nn.Conv2d(a16, 1, 1))
+        # 4b. context propagation at 1/8 (off when context_dilations is empty): dilated residual
+        # blocks over (disparity, confidence, left features) fill textureless and ambiguous
+        # regions from their surroundings; zero-initialised output, so it starts as the identity
+        self.context = bool(context_dilations)
+        if self.context:
+            cc = int(context_channels)
+            self.ctx_in = nn.Conv2d(c8 + 2, cc, 3, 1, 1)
+            self.ctx_blocks = nn.Sequential(*[ResBlock(cc, d) for d in context_dilations])
+            self.ctx_out = _zero(nn.Conv2d(cc, 1, 3, 1, 1))
         # 5. residual matching at 1/4
         self.temp4 = nn.Parameter(torch.tensor(10.0))
         self.ref_feat = nn.Conv2d(c4, rc, 3, 1, 1)
@@ -175,7 +187,12 @@ class FastStereo(StereoModel):
         a16 = _pointwise(self.agg_out16, self.agg1(a0))
         agg = _pointwise(self.agg_out, a0) + F.interpolate(a16, size=(h8, w8), mode="bilinear", align_corners=False)
         logits = (vol.mean(1, keepdim=True) * self.temp8 + agg).reshape(b, nl, h8, w8)
-        d8 = soft_argmin(logits)  # in 1/8 px
+        if self.context:
+            d8, conf = soft_argmin(logits, confidence=True)
+            c = self.act(self.ctx_in(torch.cat((x8[:b], d8 / nl, conf), 1)))
+            d8 = d8 + self.ctx_out(self.ctx_blocks(c))
+        else:
+            d8 = soft_argmin(logits)  # in 1/8 px
         # 1/4: local matching around the upsampled estimate + learned residual
         d4 = F.interpolate(d8, scale_factor=2, mode="bilinear", align_corners=False) * 2
         m4 = _unit(_pointwise(self.match4, x4))

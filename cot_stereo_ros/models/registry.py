@@ -40,16 +40,19 @@ def shipped_defaults(name: str) -> dict[str, Any]:
     return section
 
 
-def build_model(name: str, **config: Any) -> StereoModel:
+def build_model(name: str, shipped: bool = True, **config: Any) -> StereoModel:
     """Build backbone ``name``: shipped defaults, overridden by ``config`` kwargs.
 
+    ``shipped=False`` skips config/models.yaml, so keys absent from ``config`` take the
+    constructor's defaults: how a checkpoint is rebuilt (its config is complete for the code that
+    wrote it, and an option added later defaults, in the constructor, to the old behaviour).
     Unknown names and unknown config keys raise ValueError listing what is accepted.
     """
     _load_all()
     if name not in _REGISTRY:
         raise ValueError(f"unknown backbone {name!r} (known: {', '.join(sorted(_REGISTRY))})")
     cls = _REGISTRY[name]
-    cfg = {**shipped_defaults(name), **config}
+    cfg = {**(shipped_defaults(name) if shipped else {}), **config}
     params = inspect.signature(cls.__init__).parameters
     accepted = [p for p in params if p != "self"]
     unknown = sorted(set(cfg) - set(accepted))

@@ -54,6 +54,7 @@ class CoTeachConfig:
     mask_out_of_view: bool = True
     occlusion: str = "range"  # or "lrcheck" (cot_stereo_ros.occlusion.METHODS)
     grad_clip: float | None = 1.0
+    stage_weights: list[float] | None = None  # supervised: weight of each stage, coarse to fine (None: final only)
 
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None) -> "CoTeachConfig":
@@ -177,7 +178,13 @@ def supervised_step(net, optimizer, batch: Mapping[str, torch.Tensor], cfg: CoTe
     """Smooth-L1 on ground truth ``disp`` (where ``valid``), for pretraining on synthetic data."""
     if "disp" not in batch:
         raise CoTeachError("supervised mode needs ground-truth 'disp' in every sample")
-    loss = losses.supervised_loss(net(batch["left"], batch["right"]), batch["disp"], batch.get("valid"))
+    gt, valid = batch["disp"], batch.get("valid")
+    if cfg.stage_weights:  # deep supervision: every stage's full-resolution estimate (PSMNet-style)
+        preds = net(batch["left"], batch["right"], all_stages=True)
+        weights = list(cfg.stage_weights)[-len(preds):]
+        loss = sum(w * losses.supervised_loss(p, gt, valid) for w, p in zip(weights, preds[-len(weights):]))
+    else:
+        loss = losses.supervised_loss(net(batch["left"], batch["right"]), gt, valid)
     _update([net], [optimizer], loss, cfg.grad_clip)
     return {"loss": float(loss.detach()), "loss_A": float(loss.detach())}
 
