@@ -12,7 +12,11 @@ Pipeline (both views share the feature net and run as one batch, NHWC memory lay
    disparity, it cannot learn a per-level prior (a 2D net that sees the levels as channels
    collapsed to the mean disparity in our wiring tests). Its heads start at zero, so at step 0
    the logits are the plain correlation: a usable disparity and gradient from the first step.
-4. Soft-argmin regression at 1/8.
+4. Soft-argmin regression at 1/8, then (shipped default) a context stage: dilated residual blocks
+   (dilations 1-8 at 1/8: a field of view of about 500 px) over the estimate, its confidence
+   (peak probability) and the left features add a correction that fills textureless and
+   ambiguous regions (flat car bodies, occluded bands) from their surroundings. Its output conv
+   starts at zero, so it begins as the identity and weights trained without it load unchanged.
 5. Residual matching at 1/4: a local cosine correlation at offsets -R..R (1/4 px) around the
    upsampled estimate, plus left features, through dilated residual blocks; the update is a
    soft-argmin over the offsets (correlation + zero-initialised learned logits) plus a direct
@@ -31,11 +35,12 @@ wiring check (supervised random-shift pairs, test/test_models.py):
   trained as well in the wiring check;
 - NHWC (channels_last) memory: 3-10x faster small-channel convs with oneDNN; 1x1 convs run as
   GEMMs; group sums reduce over an outer dimension (interleaved groups);
-- 32 channels at 1/8 and 16 in the refinement: 85k parameters (a 0.4 MB checkpoint); the first
+- 32 channels at 1/8 and 16 in the refinement: 85k parameters without the context stage, 109k with
+  it (a 0.5 MB checkpoint); the first
   version (48/32 channels, convex x4, 178k parameters) took 2x the time of SGBM.
 
-``forward(..., all_stages=True)`` returns the 1/8, 1/4 (matching) and final estimates at full
-resolution for multi-scale losses.
+``forward(..., all_stages=True)`` returns the 1/8 (after the context stage), 1/4 (matching) and
+final estimates at full resolution for multi-scale losses.
 """
 from __future__ import annotations
 
