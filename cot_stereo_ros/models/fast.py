@@ -34,10 +34,10 @@ wiring check (supervised random-shift pairs, test/test_models.py):
 - the 4x4 patchify stem is ~5x cheaper than two strided 3x3 convs at full/half resolution and
   trained as well in the wiring check;
 - NHWC (channels_last) memory: 3-10x faster small-channel convs with oneDNN; 1x1 convs run as
-  GEMMs; group sums reduce over an outer dimension (interleaved groups);
-- 32 channels at 1/8 and 16 in the refinement: 85k parameters without the context stage, 109k with
-  it (a 0.5 MB checkpoint); the first
-  version (48/32 channels, convex x4, 178k parameters) took 2x the time of SGBM.
+  GEMMs; the group-wise correlation is one product with an unfolded view + one GEMM;
+- 32 channels at 1/8 and 16 in the refinement: 85k parameters without the context stage, 109k
+  with it (a 0.5 MB checkpoint); the first version (48/32 channels, convex x4, 178k parameters)
+  took 2x the time of SGBM.
 
 ``forward(..., all_stages=True)`` returns the 1/8 (after the context stage), 1/4 (matching) and
 final estimates at full resolution for multi-scale losses.
