@@ -3,8 +3,10 @@
     .venv/bin/python bench/bench_synthetic.py                    # 1242x375, 20 pairs, threads 2 and 1
     .venv/bin/python bench/bench_synthetic.py --pairs 50 --scale 0.5 --domain shifted
     .venv/bin/python bench/bench_synthetic.py --baselines 10     # also score SGBM/BM on 10 scenes
+    .venv/bin/python bench/bench_synthetic.py --processes 2      # throughput of 2 worker processes (default)
 
-Prints wall-clock pairs/s and process CPU s/pair per setting, the per-stage time split of one
+Prints wall-clock pairs/s and process CPU s/pair per setting (one process with 2 and 1 render
+threads, and N worker processes with one thread each, as training's DataLoader workers run it), the per-stage time split of one
 thread, and the machine load (other processes on a shared CPU slow every number down).
 """
 from __future__ import annotations
@@ -33,6 +35,30 @@ def rate(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
         render_pair(seed + i, cfg, domain)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"pairs_per_s": n / wall, "wall_ms_per_pair": 1000 * wall / n, "cpu_ms_per_pair": 1000 * cpu / n}
+
+
+def _render_range(args: tuple) -> int:
+    from cot_stereo_ros.data.synthetic import render_pair
+
+    seeds, cfg, domain = args
+    for s in seeds:
+        render_pair(s, cfg, domain)
+    return len(seeds)
+
+
+def pool_rate(n: int, seed: int, cfg: dict, domain: str | None, processes: int) -> dict:
+    """Throughput of ``processes`` worker processes (one render thread each) on distinct scenes:
+    how SyntheticStereoDataset feeds training through DataLoader workers."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    with ctx.Pool(processes) as pool:
+        pool.map(_render_range, [([seed + 20_000 + k], cfg, domain) for k in range(processes)])  # warm-up
+        chunks = [(list(range(seed + k, seed + n, processes)), cfg, domain) for k in range(processes)]
+        t0 = time.perf_counter()
+        done = sum(pool.map(_render_range, chunks))
+        wall = time.perf_counter() - t0
+    return {"pairs_per_s": done / wall, "wall_ms_per_pair": 1000 * wall / done}
 
 
 def stages(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
@@ -99,12 +125,17 @@ def main() -> None:
     p.add_argument("--scale", type=float, default=1.0, help="render_scale (1.0 = 1242x375)")
     p.add_argument("--domain", default=None)
     p.add_argument("--baselines", type=int, default=0, help="score SGBM/BM on this many scenes")
+    p.add_argument("--processes", type=int, default=2, help="also measure this many worker processes (0: skip)")
     p.add_argument("--json", help="also write the results here")
     a = p.parse_args()
     out: dict = {"load_before": _load(), "cpus": os.cpu_count(), "render_scale": a.scale, "domain": a.domain or "default"}
     for threads in (2, 1):
         cfg = {"render_scale": a.scale, "threads": threads}
         out[f"threads={threads}"] = {k: round(v, 2) for k, v in rate(a.pairs, a.seed, cfg, a.domain).items()}
+    if a.processes:
+        cfg = {"render_scale": a.scale, "threads": 1}
+        out[f"processes={a.processes}"] = {k: round(v, 2) for k, v in
+                                          pool_rate(a.pairs, a.seed, cfg, a.domain, a.processes).items()}
     out["stages_ms_one_thread"] = {k: round(v, 1) for k, v in stages(max(3, a.pairs // 4), a.seed, {"render_scale": a.scale}, a.domain).items()}
     if a.baselines:
         out["baselines"] = baselines(a.baselines, a.seed, {"render_scale": a.scale}, a.domain)
