@@ -6,6 +6,7 @@ The shipped files are found in the source tree (a checkout or an editable instal
 from __future__ import annotations
 
 import copy
+import re
 import sys
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -68,6 +69,9 @@ def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
+_EXPONENT = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+$")
+
+
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
     """Turn ``["a.b=3", "c=[1, 2]"]`` (CLI ``--set`` flags) into a nested dict; values are YAML."""
     out: dict[str, Any] = {}
@@ -79,7 +83,10 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         *parents, leaf = key.split(".")
         for p in parents:
             node = node.setdefault(p, {})
-        node[leaf] = yaml.safe_load(raw)
+        value = yaml.safe_load(raw)
+        if isinstance(value, str) and _EXPONENT.match(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e-4 (no dot) as a string
+        node[leaf] = value
     return out
 
 

@@ -113,10 +113,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """config/train_from_bag.yaml, then --config, then --set, then the explicit flags."""
-    from cot_stereo_ros.config import load_config
+    """config/train_from_bag.yaml, then --config, then --set, then the explicit flags.
 
-    cfg = load_config(CONFIG, args.config, args.set)
+    The ``train`` section starts as the full config/train.yaml (with this file's overrides), so
+    every trainer key can be set (``--set train.coteach.l1=0.5``) and a typo is still an error."""
+    from cot_stereo_ros.config import config_path, load_yaml, merge, parse_overrides
+
+    cfg = load_yaml(config_path(CONFIG))
+    cfg["train"] = merge(load_yaml(config_path("train.yaml")), cfg.get("train") or {})
+    if args.config:
+        cfg = merge(cfg, load_yaml(args.config))
+    cfg = merge(cfg, parse_overrides(args.set))
     flags = {
         ("topics", "left"): args.left, ("topics", "right"): args.right,
         ("topics", "left_info"): args.left_info, ("topics", "right_info"): args.right_info,

@@ -17,6 +17,8 @@ def test_shipped_config_found_and_overrides_merge(tmp_path):
         merge(base, {"e": 1})
     with pytest.raises(ConfigError, match="key.sub=value"):
         parse_overrides(["nonsense"])
+    # YAML 1.1 reads 1e-4 (no dot) as a string; an override means the number
+    assert parse_overrides(["lr=1e-4", "x=-2E3", "name=e5", "v=1.5"]) == {"lr": 1e-4, "x": -2000.0, "name": "e5", "v": 1.5}
     bad = tmp_path / "bad.yaml"
     bad.write_text("[1, 2]")
     with pytest.raises(ConfigError, match="must be a mapping"):
