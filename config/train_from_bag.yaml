@@ -31,7 +31,8 @@ min_steps: 1
 max_steps: 2000
 train:                  # overrides of config/train.yaml (schedule.steps / budget.time_s come from above)
   optim:
-    lr: 5.0e-5          # fine-tuning from pretrained weights: half the from-scratch rate
+    lr: 1.0e-4          # the paper's rate
+    lr_final_ratio: 0.01  # decay to 1 %: best of 1.0 / 0.1 / 0.01 on the shifted drive (docs/BENCHMARKS.md)
   data:
     batch_size: 2
     crop: [256, 512]
