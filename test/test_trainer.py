@@ -194,3 +194,16 @@ def test_dataset_source_may_list_several_folders(tmp_path):
     assert float(val[0]["left"].sum()) not in seen
     with pytest.raises(Exception, match="nope"):
         build_datasets({"source": [str(a), str(tmp_path / "nope")], "layout": None, "val_pairs": 1})
+
+
+def test_provenance_names_the_training_folders(tmp_path):
+    from torch.utils.data import ConcatDataset, Subset
+
+    from cot_stereo_ros.data.datasets import FolderStereoDataset, SyntheticStereoDataset
+    from cot_stereo_ros.data.readers import save_synthetic_folder
+    from cot_stereo_ros.data.synthetic import render_pair
+
+    a = save_synthetic_folder([render_pair(s, {"render_scale": 0.1}) for s in (1, 2)], tmp_path / "a")
+    ds = ConcatDataset([FolderStereoDataset(a), Subset(SyntheticStereoDataset(3, seed=7), [0, 1])])
+    text = trainer.describe_dataset(ds)
+    assert f"synthetic folder {a} (2 pairs)" in text and "3 synthetic scenes (seed 7" in text and "2 of them" in text

@@ -72,6 +72,11 @@ class SyntheticStereoDataset(Dataset):
     def __len__(self) -> int:
         return self.n
 
+    def describe(self) -> str:
+        """Provenance text: how many scenes, which seeds and domain."""
+        return (f"{self.n} synthetic scenes (seed {self.seed}, domain {self.domain or 'default'}"
+                f"{', ' + str(self.cfg) if self.cfg else ''})")
+
     def scene_seed(self, i: int) -> int:
         return self.seed * 1_000_003 + int(i)
 
@@ -98,6 +103,10 @@ class FolderStereoDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.reader)
+
+    def describe(self) -> str:
+        """Provenance text: layout, folder, size."""
+        return f"{self.reader.layout} folder {self.reader.root} ({len(self)} pairs)"
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         p = self.reader[i]

@@ -489,12 +489,23 @@ def _agree_stop(local: bool, world: int, device: torch.device) -> bool:
     return bool(flag.item() > 0)
 
 
+def describe_dataset(ds: Dataset) -> str:
+    """Provenance text of a training set (its own ``describe()``; subsets and concatenations of them)."""
+    from torch.utils.data import ConcatDataset, Subset
+
+    if isinstance(ds, ConcatDataset):
+        return " + ".join(describe_dataset(d) for d in ds.datasets)
+    if isinstance(ds, Subset):
+        return f"{describe_dataset(ds.dataset)}, {len(ds)} of them"
+    describe = getattr(ds, "describe", None)
+    return describe() if callable(describe) else f"{type(ds).__name__} ({len(ds)} pairs)"
+
+
 def _save_network_a(path: Path, model: torch.nn.Module, cfg: Mapping[str, Any], train_set: Dataset, step: int,
                     extra: dict[str, Any]) -> None:
     from ..models.checkpoint import save_checkpoint
 
-    describe = getattr(train_set, "describe", None)
-    data = describe() if callable(describe) else f"{type(train_set).__name__} ({len(train_set)} pairs)"
+    data = describe_dataset(train_set)
     recipe = {"mode": cfg["coteach"]["mode"], "coteach": dict(cfg["coteach"]), "schedule": dict(cfg["schedule"]),
               "optim": dict(cfg["optim"]), "batch_size": cfg["data"]["batch_size"], "crop": cfg["data"]["crop"],
               "seed": cfg.get("seed", 0)}
