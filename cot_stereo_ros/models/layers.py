@@ -54,6 +54,10 @@ def groupwise_correlation(fl: torch.Tensor, fr: torch.Tensor, levels: int, group
         raise ValueError(f"{c} channels do not split into {groups} groups")
     l = fl.permute(0, 2, 3, 1)  # B, H, W, C (a view if fl is channels_last)
     r = F.pad(fr.permute(0, 2, 3, 1), (0, 0, levels - 1, 0))  # zero columns at the left
+    if torch.jit.is_tracing():  # ONNX export: Tensor.unfold of a traced size does not export; one level at a time
+        vol = torch.stack([(l * r[:, :, levels - 1 - d: levels - 1 - d + w]).reshape(b, h, w, c // groups, groups).sum(3)
+                           for d in range(levels)], 1)  # B, D, H, W, G
+        return vol.reshape(b * levels, h, w, groups).permute(0, 3, 1, 2)
     # windows[b, y, x, k] = r[x + k] = fr[x - d] with d = levels - 1 - k (a view, no copy)
     windows = r.unfold(2, levels, 1).transpose(-1, -2)  # B, H, W, K, C
     member = (torch.arange(c, device=fl.device).unsqueeze(1) % groups
