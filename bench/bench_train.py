@@ -70,6 +70,9 @@ def run(backbone: str, procs: int, args, data: Path, tmp: Path) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     t = time.monotonic()
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if done.returncode < 0:  # killed by a signal: on Linux SIGKILL is what the OOM killer sends
+        raise SystemExit(f"{backbone} x{procs} killed by signal {-done.returncode}"
+                         f"{' (out of memory?)' if done.returncode == -9 else ''}")
     if done.returncode != 0:
         raise SystemExit(f"{backbone} x{procs} failed:\n{done.stderr[-3000:]}")
     times = json.loads((out / "times.json").read_text())
