@@ -13,6 +13,7 @@ Defaults: ``config/train_from_bag.yaml`` (its ``train`` section overrides ``conf
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import io
 import json
@@ -34,11 +35,19 @@ class AdaptError(ValueError):
 
 
 # ------------------------------------------------------------------------------------- options
-def _config_defaults() -> dict[str, Any]:
-    """Flat ``{"select.rate_hz": 2.0, ...}`` of the shipped config, shown in --help."""
+def shipped_settings() -> dict[str, Any]:
+    """config/train_from_bag.yaml with its ``train`` section expanded to the full
+    config/train.yaml (plus this file's overrides), so every trainer key can be set by
+    ``--set train.<key>=...`` and a typo is still an error."""
     from cot_stereo_ros.config import config_path, load_yaml, merge
 
     cfg = load_yaml(config_path(CONFIG))
+    cfg["train"] = merge(load_yaml(config_path("train.yaml")), cfg.get("train") or {})
+    return cfg
+
+
+def _config_defaults() -> dict[str, Any]:
+    """Flat ``{"select.rate_hz": 2.0, ...}`` of the shipped config, shown in --help."""
     flat: dict[str, Any] = {}
 
     def walk(node: Any, prefix: str) -> None:
@@ -47,11 +56,9 @@ def _config_defaults() -> dict[str, Any]:
                 walk(v, f"{prefix}{k}.")
         flat[prefix.rstrip(".")] = "none" if node is None else node
 
-    walk(cfg, "")
     try:
-        train_cfg = merge(load_yaml(config_path("train.yaml")), cfg.get("train") or {})
-        walk({"train": train_cfg}, "")
-    except Exception:  # the trainer's defaults are not needed to print help
+        walk(shipped_settings(), "")
+    except Exception:  # a broken config file is reported when the command runs, not by --help
         pass
     return flat
 
@@ -113,14 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """config/train_from_bag.yaml, then --config, then --set, then the explicit flags.
+    """:func:`shipped_settings`, then --config, then --set, then the explicit flags."""
+    from cot_stereo_ros.config import load_yaml, merge, parse_overrides
 
-    The ``train`` section starts as the full config/train.yaml (with this file's overrides), so
-    every trainer key can be set (``--set train.coteach.l1=0.5``) and a typo is still an error."""
-    from cot_stereo_ros.config import config_path, load_yaml, merge, parse_overrides
-
-    cfg = load_yaml(config_path(CONFIG))
-    cfg["train"] = merge(load_yaml(config_path("train.yaml")), cfg.get("train") or {})
+    cfg = shipped_settings()
     if args.config:
         cfg = merge(cfg, load_yaml(args.config))
     cfg = merge(cfg, parse_overrides(args.set))
@@ -160,9 +163,8 @@ def extract_options(cfg: dict[str, Any]):
 
 
 def trainer_config(cfg: dict[str, Any]) -> dict[str, Any]:
-    from cot_stereo_ros.config import load_config, merge
-
-    return merge(load_config("train.yaml"), cfg.get("train") or {})
+    """The trainer's config: the ``train`` section, complete since :func:`shipped_settings`."""
+    return copy.deepcopy(cfg["train"])
 
 
 def resolve_init(spec: str) -> Path | None:

@@ -180,9 +180,8 @@ def supervised_step(net, optimizer, batch: Mapping[str, torch.Tensor], cfg: CoTe
         raise CoTeachError("supervised mode needs ground-truth 'disp' in every sample")
     gt, valid = batch["disp"], batch.get("valid")
     if cfg.stage_weights:  # deep supervision: every stage's full-resolution estimate (PSMNet-style)
-        preds = net(batch["left"], batch["right"], all_stages=True)
-        weights = list(cfg.stage_weights)[-len(preds):]
-        loss = sum(w * losses.supervised_loss(p, gt, valid) for w, p in zip(weights, preds[-len(weights):]))
+        preds = net(batch["left"], batch["right"], all_stages=True)  # paired from the final stage back
+        loss = sum(w * losses.supervised_loss(p, gt, valid) for w, p in zip(reversed(cfg.stage_weights), reversed(preds)))
     else:
         loss = losses.supervised_loss(net(batch["left"], batch["right"]), gt, valid)
     _update([net], [optimizer], loss, cfg.grad_clip)
