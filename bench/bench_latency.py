@@ -11,6 +11,8 @@ Usage:
     .venv/bin/python bench/bench_latency.py                     # full table (markdown on stdout)
     .venv/bin/python bench/bench_latency.py --runs 7 --threads 2 --backbones fast
     .venv/bin/python bench/bench_latency.py --leastereo-full    # also LEAStereo at 1242x375 (slow, GBs)
+    .venv/bin/python bench/bench_latency.py --backbones fast --backends torch --scales 1.0 0.75 0.6
+                                                                # the engine's inference scale (speed knob)
 """
 from __future__ import annotations
 
@@ -73,7 +75,7 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int) -> dict:
 
         torch.manual_seed(0)
         model = build_model(cfg["backbone"])
-        engine = StereoEngine(model, backend=cfg["backend"], threads=threads,
+        engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
                               occlusion="range" if cfg.get("occlusion") else "none")
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
         label = engine.describe()
@@ -104,10 +106,12 @@ def _configs(args) -> list[tuple[str, dict]]:
         for backbone in args.backbones:
             if backbone == "leastereo" and size == "full" and not args.leastereo_full:
                 continue
-            for backend in args.backends:
-                out.append((size, {"kind": "model", "backbone": backbone, "backend": backend}))
-            if backbone == "fast":
-                out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True}))
+            for scale in args.scales:
+                sc = {} if scale == 1.0 else {"scale": scale}
+                for backend in args.backends:
+                    out.append((size, {"kind": "model", "backbone": backbone, "backend": backend, **sc}))
+                if backbone == "fast":
+                    out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True, **sc}))
     return out
 
 
@@ -116,7 +120,8 @@ def _name(cfg: dict) -> str:
         return "OpenCV StereoSGBM (3-way, 128 disp, block 5)"
     if cfg["kind"] == "bm":
         return "OpenCV StereoBM (128 disp, block 15)"
-    return f"{cfg['backbone']} / {cfg['backend']}" + (" + occlusion (2-view pass)" if cfg.get("occlusion") else "")
+    scale = f" @ scale {cfg['scale']:g}" if cfg.get("scale", 1.0) != 1.0 else ""
+    return f"{cfg['backbone']} / {cfg['backend']}{scale}" + (" + occlusion (2-view pass)" if cfg.get("occlusion") else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", nargs="+", default=["full", "half"], choices=sorted(SIZES))
     p.add_argument("--backbones", nargs="+", default=["fast", "leastereo"])
     p.add_argument("--backends", nargs="+", default=["torch", "onnxruntime"])
+    p.add_argument("--scales", nargs="+", type=float, default=[1.0],
+                   help="network inference scales (StereoEngine scale; disparity still at full size)")
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")
     p.add_argument("--threads", type=int, default=2, help="threads for torch, onnxruntime and OpenCV")
     p.add_argument("--leastereo-full", action="store_true", help="also LEAStereo at 1242x375 (minutes, GBs of RAM)")

@@ -22,6 +22,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -287,13 +288,12 @@ class StereoEngine:
         lnp, rnp, batched = _validate(left, right)
         want_occ = self.occlusion != "none" and occlusion is not False
         n, h, w, _ = lnp.shape
+        hs, ws = h, w
+        if self.scale < 1.0:  # area-averaged resize of the uint8 images (OpenCV: 3-5x cheaper than torch's antialias)
+            hs, ws = max(1, round(h * self.scale)), max(1, round(w * self.scale))
+            lnp, rnp = _resize_batch(lnp, ws, hs, cv2.INTER_AREA), _resize_batch(rnp, ws, hs, cv2.INTER_AREA)
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).float().div_(255.0)  # noqa: E731
         lt, rt = to_t(lnp), to_t(rnp)
-        hs, ws = h, w
-        if self.scale < 1.0:
-            hs, ws = max(1, round(h * self.scale)), max(1, round(w * self.scale))
-            lt = F.interpolate(lt, size=(hs, ws), mode="bilinear", align_corners=False, antialias=True)
-            rt = F.interpolate(rt, size=(hs, ws), mode="bilinear", align_corners=False, antialias=True)
         with self._lock, torch.inference_mode():
             if want_occ:  # right view = flip(net(flip(R), flip(L))), batched with the left pass
                 disp = self._run(torch.cat((lt, rt.flip(-1)), 0), torch.cat((rt, lt.flip(-1)), 0)).float().cpu()
@@ -301,16 +301,21 @@ class StereoEngine:
                 occ = estimate_occlusion(d_left, d_right, self.occlusion)
             else:
                 d_left, occ = self._run(lt, rt).float().cpu(), None
-            if (hs, ws) != (h, w):
-                d_left = F.interpolate(d_left, size=(h, w), mode="bilinear", align_corners=False) * (w / ws)
-                if occ is not None:
-                    occ = F.interpolate(occ, size=(h, w), mode="bilinear", align_corners=False).clamp_(0, 1)
         disp_np = d_left[:, 0].numpy().astype(np.float32, copy=False)
         occ_np = occ[:, 0].numpy().astype(np.float32, copy=False) if occ is not None else None
+        if (hs, ws) != (h, w):
+            disp_np = _resize_batch(disp_np, w, h, cv2.INTER_LINEAR) * np.float32(w / ws)
+            if occ_np is not None:
+                occ_np = np.clip(_resize_batch(occ_np, w, h, cv2.INTER_LINEAR), 0.0, 1.0)
         if not batched:
             disp_np = disp_np[0]
             occ_np = occ_np[0] if occ_np is not None else None
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
+
+
+def _resize_batch(a: np.ndarray, width: int, height: int, interpolation: int) -> np.ndarray:
+    """``cv2.resize`` of every image of a batch (N x H x W [x C]) to ``width`` x ``height``."""
+    return np.stack([cv2.resize(x, (width, height), interpolation=interpolation) for x in a])
 
 
 def build_engine_for_test(name: str = "fast", **config: Any) -> StereoEngine:

@@ -2,10 +2,11 @@
 
     python -m cot_stereo_ros.evaluate DATASET_DIR [--checkpoint PATH] [--methods model,sgbm,bm]
         [--json OUT] [--panels DIR] [--max-pairs N] [--layout L] [--device cpu] [--num-disp 128]
+        [--scale 1.0]
 
 The folder is any layout ``data.readers`` knows (KITTI 2012/2015, Middlebury, Scene Flow, our
 synthetic folders). The network is the shipped default checkpoint unless ``--checkpoint`` is given,
-run through ``engine.StereoEngine``; the baselines come from ``baselines``. All methods are scored
+run through ``engine.StereoEngine`` (at ``--scale`` of the input resolution: the node's speed knob); the baselines come from ``baselines``. All methods are scored
 by ``metrics`` (invalid estimates KITTI-filled, density reported) and printed side by side.
 The occlusion columns score the network's occlusion map, and for the baselines their invalid
 pixels read as "occluded", against the true mask where the dataset has one.
@@ -60,10 +61,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-pairs", type=int, default=None, help="evaluate at most N pairs")
     p.add_argument("--device", default="cpu", help="inference device for the network (cpu, cuda)")
     p.add_argument("--num-disp", type=int, default=128, help="disparity range of the baselines (default 128)")
+    p.add_argument("--scale", type=float, default=1.0,
+                   help="run the network on images resized by this factor in (0, 1] (disparity scored at full size)")
     return p
 
 
-def _model_method(checkpoint: str | None, device: str) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
+def _model_method(checkpoint: str | None, device: str, scale: float = 1.0) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
     try:
         from cot_stereo_ros.engine import StereoEngine
     except ImportError as exc:
@@ -78,7 +81,7 @@ def _model_method(checkpoint: str | None, device: str) -> Callable[[StereoPair],
         path = Path(checkpoint)
         if not path.is_file():
             raise EvaluateError(f"--checkpoint {path}: no such file")
-    engine = StereoEngine(checkpoint=str(path), device=device)
+    engine = StereoEngine(checkpoint=str(path), device=device, scale=scale)
 
     def run(pair: StereoPair) -> tuple[np.ndarray, np.ndarray | None]:
         out = engine.infer(pair.left, pair.right)
@@ -154,17 +157,21 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 
 def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: str | None = None,
              layout: str | None = None, max_pairs: int | None = None, panels: str | Path | None = None,
-             device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print) -> dict[str, Any]:
-    """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}."""
+             device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print,
+             scale: float = 1.0) -> dict[str, Any]:
+    """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}.
+    ``scale``: the network's inference scale (see ``StereoEngine``)."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise EvaluateError(f"unknown method(s) {', '.join(unknown) or '(none given)'} (known: {', '.join(METHODS)})")
     if max_pairs is not None and max_pairs < 1:
         raise EvaluateError(f"--max-pairs must be >= 1, got {max_pairs}")
+    if not 0.0 < scale <= 1.0:
+        raise EvaluateError(f"--scale must be in (0, 1], got {scale}")
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")
-    runners = {m: (_model_method(checkpoint, device) if m == "model" else _baseline_method(m, num_disp)) for m in methods}
+    runners = {m: (_model_method(checkpoint, device, scale) if m == "model" else _baseline_method(m, num_disp)) for m in methods}
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
     per_pair = []
     n = 0
@@ -194,7 +201,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     if n == 0:
         raise EvaluateError(f"{dataset}: no pair with ground truth")
     log(f"{reader.layout}: {n} pair(s) from {dataset}")
-    return {"dataset": str(dataset), "layout": reader.layout, "pairs": n,
+    return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "scale": scale,
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
 
@@ -215,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     res = evaluate(args.dataset, methods, args.checkpoint, args.layout, args.max_pairs, args.panels, args.device,
-                   args.num_disp, log=lambda s: print(s, file=sys.stderr))
+                   args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale)
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:

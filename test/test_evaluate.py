@@ -93,3 +93,18 @@ def test_checkpoint_through_engine(folder, tmp_path):
     m = res["methods"]["model"]
     assert np.isfinite(m["epe_all"]) and m["density"] == pytest.approx(100.0)
     assert "occ_f1" in m
+
+
+@pytest.mark.skipif(importlib.util.find_spec("cot_stereo_ros.engine") is None, reason="engine not written yet")
+def test_scale_runs_the_network_smaller_and_scores_at_full_size(folder, tmp_path):
+    from cot_stereo_ros.models import build_model
+    from cot_stereo_ros.models.checkpoint import save_checkpoint
+
+    ckpt = str(save_checkpoint(tmp_path / "tiny.pt", build_model("fast", max_disp=32)))
+    full = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None)
+    half = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, scale=0.5)
+    assert half["scale"] == 0.5 and full["scale"] == 1.0
+    assert half["methods"]["model"]["n_all"] == full["methods"]["model"]["n_all"]  # scored on the same pixels
+    assert half["methods"]["model"]["epe_all"] != full["methods"]["model"]["epe_all"]
+    with pytest.raises(ValueError, match="--scale must be in"):
+        evaluate(folder, ["model"], checkpoint=ckpt, scale=1.5, log=lambda s: None)
