@@ -14,6 +14,7 @@ coteach:
   l2: 0.01              # data-augmentation weight (not in the paper; 0.1 measured to stall learning from scratch)
   alpha: 0.85           # SSIM / L1 balance of L_ph
   smooth_normalize: true    # divide D by its mean inside L_sm (scale-free l1)
+  smooth_order: 1           # 1: the paper's first-order L_sm; 2: second-order (zero on slanted planes)
   mask_out_of_view: true    # drop pixels whose match x - d leaves the right image from L_ph
   occlusion: range       # range (range map, Wang et al. 2018) | lrcheck (left-right check)
   grad_clip: 1.0        # max gradient norm per network (null: off)
@@ -29,6 +30,7 @@ optim:
   lr_final_ratio: 0.1   # exponential decay: lr * ratio ** (step / total_steps)
   betas: [0.9, 0.999]
   weight_decay: 0.0
+  ema: null             # decay of a moving average of the weights (e.g. 0.98), validated and saved instead; null: off
 augment:                # cot_stereo_ros.training.augment.AugmentConfig
   spatial: true
   scale: [0.8, 1.25]    # log-uniform shared zoom (in and out: see augment.py)

@@ -90,6 +90,24 @@ def test_smoothness_hand_values():
     assert a.item() == pytest.approx(b.item(), rel=1e-5)
 
 
+def test_second_order_smoothness_is_zero_on_planes_and_hand_values():
+    flat = torch.zeros(1, 3, 4, 5)
+    ys, xs = torch.meshgrid(torch.arange(4.0), torch.arange(5.0), indexing="ij")
+    plane = (3.0 + 0.7 * xs - 0.4 * ys).view(1, 1, 4, 5)
+    assert losses.smoothness_loss(flat, plane, normalize=False, order=2).item() == pytest.approx(0.0, abs=1e-6)
+    assert losses.smoothness_loss(flat, plane, normalize=False, order=1).item() > 1.0  # first order penalises the slope
+    disp = torch.tensor([[1.0, 2.0, 4.0]]).view(1, 1, 1, 3)  # second difference in x: 4 - 2*2 + 1 = 1
+    disp3 = disp.expand(1, 1, 3, 3)
+    got = losses.smoothness_loss(torch.zeros(1, 3, 3, 3), disp3, normalize=False, order=2)
+    assert got.item() == pytest.approx(1.0, rel=1e-6)  # x: 1 per row, mean 1; y: rows equal, 0
+    edge = torch.zeros(1, 3, 3, 3)
+    edge[..., 2] = 1.0  # an image step between columns 1 and 2 damps the second difference centred on column 1
+    got = losses.smoothness_loss(edge, disp3, normalize=False, order=2)
+    assert got.item() == pytest.approx(math.exp(-1), rel=1e-6)
+    with pytest.raises(ValueError, match="order"):
+        losses.smoothness_loss(flat, plane, order=3)
+
+
 def test_augmentation_loss_hand_value():
     target = torch.zeros(1, 1, 2, 2)
     pred = torch.tensor([[0.5, 2.0], [1.0, 0.0]]).view(1, 1, 2, 2)

@@ -93,6 +93,25 @@ def test_stopped_run_resumes_with_same_step_threshold_and_lr(tmp_path):
     assert [int(r["step"]) for r in csv.DictReader(open(tmp_path / "part" / "metrics.csv"))] == list(range(1, 11))
 
 
+def test_weight_average_is_saved_and_resumes(tmp_path):
+    ds, d = LayeredPairs(16), 0.5
+    plain = [_weights(trainer.train(tiny_cfg("schedule.steps=3", f"budget.steps={k}"), ds, out_dir=tmp_path / f"p{k}").checkpoint)
+             for k in (1, 2, 3)]
+    ema = trainer.train(tiny_cfg("schedule.steps=3", f"optim.ema={d}"), ds, out_dir=tmp_path / "ema")
+    got = _weights(ema.checkpoint)
+    for k, v in got.items():  # AveragedModel: the first step copies, then e = d e + (1 - d) w
+        want = d * (d * plain[0][k] + (1 - d) * plain[1][k]) + (1 - d) * plain[2][k]
+        assert torch.allclose(v, want, atol=1e-6), k
+    assert not all(torch.allclose(got[k], plain[2][k]) for k in got)  # the average is not the last weights
+    part = trainer.train(tiny_cfg("schedule.steps=3", f"optim.ema={d}", "budget.steps=2", "checkpoint.every=1"), ds,
+                         out_dir=tmp_path / "part")
+    assert part.step == 2
+    rest = trainer.train(tiny_cfg("schedule.steps=3", f"optim.ema={d}"), ds, out_dir=tmp_path / "part", resume=True)
+    assert all(torch.allclose(v, _weights(rest.checkpoint)[k], atol=1e-6) for k, v in got.items())
+    with pytest.raises(trainer.TrainError, match="optim.ema"):
+        trainer.train(tiny_cfg("optim.ema=1.5"), ds, out_dir=tmp_path / "bad")
+
+
 class _InterruptAt(torch.utils.data.Dataset):
     """Sends this process SIGINT (Ctrl-C) when sample number ``at`` is fetched."""
 

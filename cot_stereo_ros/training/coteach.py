@@ -51,6 +51,7 @@ class CoTeachConfig:
     l2: float = 0.01  # data-augmentation weight
     alpha: float = 0.85
     smooth_normalize: bool = True
+    smooth_order: int = 1  # 1: the paper's first-order L_sm; 2: second-order (zero on planes)
     mask_out_of_view: bool = True
     occlusion: str = "range"  # or "lrcheck" (cot_stereo_ros.occlusion.METHODS)
     grad_clip: float | None = 1.0
@@ -70,6 +71,8 @@ class CoTeachConfig:
             raise CoTeachError(f"occlusion must be 'range' or 'lrcheck', got {out.occlusion!r}")
         if out.mode != "supervised" and not (out.photometric or out.smoothness or out.augmentation):
             raise CoTeachError("at least one of photometric, smoothness, augmentation must be on")
+        if out.smooth_order not in (1, 2):
+            raise CoTeachError(f"smooth_order must be 1 or 2, got {out.smooth_order!r}")
         if out.l1 < 0 or out.l2 < 0 or not 0.0 <= out.alpha <= 1.0:
             raise CoTeachError(f"need l1, l2 >= 0 and alpha in [0, 1], got {out.l1}, {out.l2}, {out.alpha}")
         return out
@@ -128,7 +131,7 @@ def hybrid_loss(left, right, own: Outputs, O: torch.Tensor, O_t: torch.Tensor | 
     """Lines 6-7: ``L_ph(I_l, I_r, D, O) + l1 L_sm(I_l, D) + l2 L_da(D~, D~*, O~)`` (O, O~ maybe the peer's)."""
     zero = own.D.new_zeros(())
     ph = losses.photometric_loss(left, right, own.D, O, cfg.alpha, cfg.mask_out_of_view) if cfg.photometric else zero
-    sm = losses.smoothness_loss(left, own.D, cfg.smooth_normalize) if cfg.smoothness else zero
+    sm = losses.smoothness_loss(left, own.D, cfg.smooth_normalize, cfg.smooth_order) if cfg.smoothness else zero
     da = losses.augmentation_loss(own.D_t, own.D_t_star, O_t) if cfg.augmentation else zero
     return {"loss": ph + cfg.l1 * sm + cfg.l2 * da, "ph": ph, "sm": sm, "da": da}
 

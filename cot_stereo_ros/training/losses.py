@@ -84,22 +84,30 @@ def photometric_loss(
     return (err * weight).sum() / weight.sum().clamp_min(_EPS)
 
 
-def smoothness_loss(image: torch.Tensor, disp: torch.Tensor, normalize: bool = True) -> torch.Tensor:
-    """Eq. 2: edge-aware first-order smoothness, ``|grad_d D| * exp(-|grad_d I|)`` over d in {x, y}.
+def smoothness_loss(image: torch.Tensor, disp: torch.Tensor, normalize: bool = True, order: int = 1) -> torch.Tensor:
+    """Eq. 2: edge-aware smoothness, ``|grad_d D| * exp(-|grad_d I|)`` over d in {x, y}.
 
+    ``order`` 1 is the paper's first-order term; 2 penalises the second difference
+    ``|D(x-1) - 2 D(x) + D(x+1)|`` instead, which is zero on any plane, so slanted surfaces (a
+    car side, the road) are not pulled towards fronto-parallel where the image has no texture.
     Each direction's term is averaged over its pixels and the two are summed. The image gradient
     is the mean absolute difference over the colour channels. With ``normalize`` the disparity is
     divided by its per-image mean first (Godard et al.), which makes the weight ``l1`` independent
     of the disparity range of the rig. The mean is stop-gradiented: through it the loss would fall
     by adding a constant to every disparity, a drift measured to push predictions out of range.
     """
+    if order not in (1, 2):
+        raise ValueError(f"smoothness order must be 1 or 2, got {order!r}")
     if normalize:
         disp = disp / disp.mean(dim=(2, 3), keepdim=True).detach().clamp_min(_EPS)
-    dx_d = (disp[..., :, 1:] - disp[..., :, :-1]).abs()
-    dy_d = (disp[..., 1:, :] - disp[..., :-1, :]).abs()
     dx_i = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
     dy_i = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
-    return (dx_d * torch.exp(-dx_i)).mean() + (dy_d * torch.exp(-dy_i)).mean()
+    dx_d = disp[..., :, 1:] - disp[..., :, :-1]
+    dy_d = disp[..., 1:, :] - disp[..., :-1, :]
+    if order == 2:  # second differences, weighted by the larger image step on either side
+        dx_d, dx_i = dx_d[..., :, 1:] - dx_d[..., :, :-1], torch.maximum(dx_i[..., :, 1:], dx_i[..., :, :-1])
+        dy_d, dy_i = dy_d[..., 1:, :] - dy_d[..., :-1, :], torch.maximum(dy_i[..., 1:, :], dy_i[..., :-1, :])
+    return (dx_d.abs() * torch.exp(-dx_i)).mean() + (dy_d.abs() * torch.exp(-dy_i)).mean()
 
 
 def smooth_l1(x: torch.Tensor) -> torch.Tensor:

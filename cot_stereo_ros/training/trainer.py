@@ -34,7 +34,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -219,6 +219,9 @@ def _check_config(cfg: Mapping[str, Any]) -> None:
             raise TrainError(f"log.{key} must be >= 1")
     if int(cfg["checkpoint"]["every"]) < 1:
         raise TrainError("checkpoint.every must be >= 1")
+    ema = cfg["optim"].get("ema")
+    if ema is not None and not (isinstance(ema, (int, float)) and 0.0 < float(ema) < 1.0):
+        raise TrainError(f"optim.ema must be a decay in (0, 1) or null, got {ema!r}")
 
 
 def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -385,6 +388,8 @@ def train(
             for opt, sd in zip(opts, state["opts"]):
                 opt.load_state_dict(sd)
         models = nets
+        emas = _weight_averages(models, opt_cfg.get("ema"), state)
+        saved = [e.module for e in emas] if emas else models  # what is validated and written out
         if world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -421,16 +426,17 @@ def train(
             _save_state(out_dir / "state.pt", {
                 "format": STATE_FORMAT, "version": STATE_VERSION, "step": step, "total_steps": total,
                 "config": cfg, "nets": [m.state_dict() for m in models], "opts": [o.state_dict() for o in opts],
+                "emas": [e.state_dict() for e in emas] if emas else None,
                 "history": history, "elapsed": elapsed0 + time.monotonic() - t0,
             })
-            _save_network_a(out_dir / "network_a.pt", models[0], cfg, train_set, step, extra)
+            _save_network_a(out_dir / "network_a.pt", saved[0], cfg, train_set, step, extra)
 
         last_val = None
         t0 = time.monotonic()
         rate = None
         interrupted = False
         if is_main and val_set is not None and cfg["log"]["val_at_start"] and step == 0:
-            last_val = validate(models[0], val_set, device)
+            last_val = validate(saved[0], val_set, device)
             if last_val:
                 history.append({"step": 0, **last_val})
                 writer.row({"step": 0, **last_val})
@@ -443,6 +449,8 @@ def train(
                         group["lr"] = lr_at(step)
                 gen = torch.Generator(device=device).manual_seed(seed * 1_000_003 + step * 31 + rank)
                 logs = coteach_step(nets, opts, batch_data, R_at(step), ct, acfg, gen)
+                for avg, model in zip(emas, models):
+                    avg.update_parameters(model)
                 step += 1
                 now = time.monotonic()
                 step_s = now - t_last  # this step, data wait included
@@ -456,7 +464,7 @@ def train(
                         history.append(logs)
                         writer.row(logs)
                     if val_set is not None and (step % int(cfg["log"]["val_every"]) == 0 or step == budget_steps):
-                        last_val = validate(models[0], val_set, device)
+                        last_val = validate(saved[0], val_set, device)
                         if last_val:
                             history.append({"step": step, **last_val})
                             writer.row({"step": step, **last_val})
@@ -478,7 +486,22 @@ def train(
             writer.close()
         if world > 1:
             dist.barrier()
-    return TrainResult(out_dir / "network_a.pt", out_dir / "state.pt", step, total, interrupted, history, last_val, models)
+    return TrainResult(out_dir / "network_a.pt", out_dir / "state.pt", step, total, interrupted, history, last_val, saved)
+
+
+def _weight_averages(models: Sequence[torch.nn.Module], decay: Any, state: Mapping[str, Any] | None) -> list[Any]:
+    """``optim.ema``: an exponential moving average of each network's weights (and buffers),
+    ``torch.optim.swa_utils.AveragedModel``; empty when off. Averaging damps the step-to-step noise
+    of small-batch adaptation; the average is what gets validated and saved."""
+    if decay is None:
+        return []
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    emas = [AveragedModel(m, multi_avg_fn=get_ema_multi_avg_fn(float(decay)), use_buffers=True) for m in models]
+    if state is not None and state.get("emas"):
+        for e, sd in zip(emas, state["emas"]):
+            e.load_state_dict(sd)
+    return emas
 
 
 def _agree_stop(local: bool, world: int, device: torch.device) -> bool:
