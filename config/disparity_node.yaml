@@ -24,7 +24,7 @@ disparity_node:
       points2: true           # organised PointCloud2, xyz + rgb
       disparity_image: false  # rgb8 colourised disparity for viewing
     occlusion:
-      method: range           # range | lrcheck | none (read-only: fixed at start-up)
+      method: range           # range | lrcheck | union | none (read-only: fixed at start-up)
       format: probability     # probability (32FC1 in [0, 1]) | mask (mono8, 255 = occluded)
       threshold: 0.5          # probability at or above which a pixel is occluded (mask, masking)
       mask_disparity: false   # also invalidate occluded pixels in disparity, depth and points2

@@ -16,7 +16,7 @@ coteach:
   smooth_normalize: true    # divide D by its mean inside L_sm (scale-free l1)
   smooth_order: 1           # 1: the paper's first-order L_sm; 2: second-order (zero on slanted planes)
   mask_out_of_view: true    # drop pixels whose match x - d leaves the right image from L_ph
-  occlusion: range       # range (range map, Wang et al. 2018) | lrcheck (left-right check)
+  occlusion: range       # range (range map, Wang et al. 2018) | lrcheck (left-right check) | union (either)
   grad_clip: 1.0        # max gradient norm per network (null: off)
   stage_weights: null   # supervised: loss weight per stage, coarse to fine, e.g. [0.5, 0.7, 1.0] (null: final only)
 schedule:

@@ -29,10 +29,10 @@ import torch.nn.functional as F
 
 from .models import StereoModel, default_checkpoint_path, load_checkpoint
 from .models.registry import build_model
-from .occlusion import estimate_occlusion
+from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion
 
 BACKENDS = ("torch", "onnxruntime")
-OCCLUSION = ("range", "lrcheck", "none")
+OCCLUSION = (*OCCLUSION_METHODS, "none")
 ONNX_OPSET = 17
 
 
@@ -202,7 +202,7 @@ class StereoEngine:
     worker threads then sleep instead of spinning (measured 5-10x faster there; see
     docs/BENCHMARKS.md), for torch's OpenMP and, by this engine, for ONNX Runtime too.
     ``scale`` in (0, 1]: run on images resized by ``scale`` (disparity values are multiplied by the
-    width ratio and the maps resized back). ``occlusion``: "range" | "lrcheck" | "none".
+    width ratio and the maps resized back). ``occlusion``: "range" | "lrcheck" | "union" | "none".
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",

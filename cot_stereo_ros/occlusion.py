@@ -6,6 +6,9 @@
   pixel x' to x' + d_R(x') with linear weights; visibility = clamp(sum, 0, 1); O = 1 - visibility.
 * :func:`lr_check_occlusion`: left-right consistency check (occluded where the two disparities
   disagree, or where the match falls outside the right image).
+* ``union``: occluded where either says so (the larger of the two maps): higher recall for
+  training masks, where dropping a visible pixel costs little and keeping an occluded one
+  teaches a wrong match.
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ import torch
 
 from .warp import warp_right_to_left
 
-METHODS = ("range", "lrcheck")
+METHODS = ("range", "lrcheck", "union")
 
 
 def _check(name: str, d: torch.Tensor) -> None:
@@ -75,9 +78,11 @@ def lr_check_occlusion(d_left: torch.Tensor, d_right: torch.Tensor) -> torch.Ten
 
 
 def estimate_occlusion(d_left: torch.Tensor, d_right: torch.Tensor, method: str = "range") -> torch.Tensor:
-    """Occlusion of the left view by ``method`` ("range" | "lrcheck"); Bx1xHxW in [0, 1]."""
+    """Occlusion of the left view by ``method`` ("range" | "lrcheck" | "union"); Bx1xHxW in [0, 1]."""
     if method == "range":
         return range_map_occlusion(d_right)
     if method == "lrcheck":
         return lr_check_occlusion(d_left, d_right)
+    if method == "union":
+        return torch.maximum(range_map_occlusion(d_right), lr_check_occlusion(d_left, d_right))
     raise ValueError(f"unknown occlusion method {method!r} (known: {', '.join(METHODS)})")

@@ -34,7 +34,7 @@ def iou(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 @pytest.mark.parametrize("d0,d1", [(4.0, 12.0), (3.5, 19.25), (0.0, 9.0)])
-@pytest.mark.parametrize("method", ["range", "lrcheck"])
+@pytest.mark.parametrize("method", ["range", "lrcheck", "union"])
 def test_box_occlusion_band_matches_truth(method, d0, d1):
     d_left, d_right, truth = box_scene(d0, d1)
     occ = estimate_occlusion(d_left, d_right, method)
@@ -109,3 +109,12 @@ def test_left_right_disparities_with_grad_keeps_left_graph():
     wrapped = lambda l, r: net(l)  # noqa: E731
     d_left, d_right = left_right_disparities(wrapped, torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 4), with_grad=True)
     assert d_left.requires_grad and not d_right.requires_grad
+
+
+def test_union_is_the_larger_of_the_two_maps():
+    torch.manual_seed(0)
+    d_left = 6.0 + 3.0 * torch.rand(2, 1, 12, 40)
+    d_right = 6.0 + 3.0 * torch.rand(2, 1, 12, 40)
+    u = estimate_occlusion(d_left, d_right, "union")
+    assert torch.equal(u, torch.maximum(range_map_occlusion(d_right), lr_check_occlusion(d_left, d_right)))
+    assert (u > range_map_occlusion(d_right)).any() and (u > lr_check_occlusion(d_left, d_right)).any()

@@ -89,7 +89,7 @@ PARAMS: dict[str, _Spec] = {
     "outputs.depth": _Spec("publish depth (REP-118 32FC1 metres, NaN invalid)"),
     "outputs.points2": _Spec("publish points2 (organised sensor_msgs/PointCloud2)"),
     "outputs.disparity_image": _Spec("publish disparity_image (rgb8 colourised disparity)"),
-    "occlusion.method": _Spec("how occlusion is estimated", True, ("range", "lrcheck", "none")),
+    "occlusion.method": _Spec("how occlusion is estimated", True, ("range", "lrcheck", "union", "none")),
     "occlusion.format": _Spec("occlusion topic format: 32FC1 probability or mono8 mask", False,
                               ("probability", "mask")),
     "occlusion.threshold": _Spec("occlusion probability at or above which a pixel counts as occluded",

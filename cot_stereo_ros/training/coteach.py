@@ -53,7 +53,7 @@ class CoTeachConfig:
     smooth_normalize: bool = True
     smooth_order: int = 1  # 1: the paper's first-order L_sm; 2: second-order (zero on planes)
     mask_out_of_view: bool = True
-    occlusion: str = "range"  # or "lrcheck" (cot_stereo_ros.occlusion.METHODS)
+    occlusion: str = "range"  # or "lrcheck" | "union" (cot_stereo_ros.occlusion.METHODS)
     grad_clip: float | None = 1.0
     stage_weights: list[float] | None = None  # supervised: weight of each stage, coarse to fine (None: final only)
 
@@ -67,8 +67,10 @@ class CoTeachConfig:
         out = cls(**cfg)
         if out.mode not in MODES:
             raise CoTeachError(f"mode must be one of {MODES}, got {out.mode!r}")
-        if out.occlusion not in ("range", "lrcheck"):
-            raise CoTeachError(f"occlusion must be 'range' or 'lrcheck', got {out.occlusion!r}")
+        from cot_stereo_ros.occlusion import METHODS as OCCLUSION_METHODS
+
+        if out.occlusion not in OCCLUSION_METHODS:
+            raise CoTeachError(f"occlusion must be one of {OCCLUSION_METHODS}, got {out.occlusion!r}")
         if out.mode != "supervised" and not (out.photometric or out.smoothness or out.augmentation):
             raise CoTeachError("at least one of photometric, smoothness, augmentation must be on")
         if out.smooth_order not in (1, 2):
