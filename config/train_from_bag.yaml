@@ -30,9 +30,14 @@ time_budget_s: 900      # training time budget (15 min); training also stops whe
 min_steps: 1
 max_steps: 2000
 train:                  # overrides of config/train.yaml (schedule.steps / budget.time_s come from above)
-  optim:
+  coteach:              # co-teaching of A and B (swap, dynamic threshold) on L_ph: chosen by experiment, see
+    smoothness: false   # docs/BENCHMARKS.md "Adaptation: what hurt D1": from pretrained weights L_sm and L_da
+    augmentation: false # (above all its noise patches) raised D1; L_ph alone (Table 1 row d) did least harm,
+    occlusion: union    # and with the union occlusion mask (range map or left-right check) and a weight
+  optim:                # average it lowered D1 on held-out scenes of the shifted domain
     lr: 1.0e-4          # the paper's rate
     lr_final_ratio: 0.01  # decay to 1 %: best of 1.0 / 0.1 / 0.01 on the shifted drive (docs/BENCHMARKS.md)
+    ema: 0.98           # save the moving average of the weights (damps small-batch noise)
   data:
     batch_size: 2
     crop: [256, 512]
