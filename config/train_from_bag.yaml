@@ -28,7 +28,9 @@ steps: auto             # optimiser steps; auto: as many as fit in time_budget_s
                         # 3-step calibration run on this machine (printed), between min_steps and max_steps
 time_budget_s: 900      # training time budget (15 min); training also stops when it runs out
 min_steps: 1
-max_steps: 2000
+max_steps: 150          # from the shipped weights, short adaptation measured best: 150 steps lowered D1 on the
+                        # shifted domain, 495 raised it (occluded pixels drift; docs/BENCHMARKS.md). With
+                        # --init scratch give --steps N (thousands) or --set max_steps=N
 train:                  # overrides of config/train.yaml (schedule.steps / budget.time_s come from above)
   coteach:              # co-teaching of A and B (swap, dynamic threshold) on L_ph: chosen by experiment, see
     smoothness: false   # docs/BENCHMARKS.md "Adaptation: what hurt D1": from pretrained weights L_sm and L_da
