@@ -102,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("training budget (the rest: --set train.<config/train.yaml key>=VALUE)")
     g.add_argument("--steps", default=None,
                    help=f"optimiser steps, or 'auto': as many as fit in --time-budget at the speed measured by a "
-                        f"3-step calibration run (default: {D['steps']}; config steps)")
+                        f"3-step calibration run, between min_steps and max_steps ({D['min_steps']}-{D['max_steps']}) "
+                        f"(default: {D['steps']}; config steps)")
     g.add_argument("--time-budget", type=float, default=None,
                    help=f"training time budget in seconds (default: {D['time_budget_s']}; config time_budget_s)")
     g.add_argument("--batch-size", type=int, default=None, help=f"pairs per step (default: {D['train.data.batch_size']}; config train.data.batch_size)")
