@@ -12,6 +12,8 @@ coteach:
   augmentation: true    # L_da on/off
   l1: 0.1               # smoothness weight (not in the paper)
   l2: 0.01              # data-augmentation weight (not in the paper; 0.1 measured to stall learning from scratch)
+  l3: 0.0               # occluded-pixel prior (not in the paper): pixels dropped from L_ph held near a frozen copy of
+                        # the initial network (smooth L1 weighted by O); 0: off
   alpha: 0.85           # SSIM / L1 balance of L_ph
   smooth_normalize: true    # divide D by its mean inside L_sm (scale-free l1)
   smooth_order: 1           # 1: the paper's first-order L_sm; 2: second-order (zero on slanted planes)

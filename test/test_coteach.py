@@ -165,11 +165,20 @@ def test_one_step_updates_every_network(mode, switches):
         assert any(not torch.equal(p, q) for p, q in zip(n.parameters(), b))
 
 
-@pytest.mark.parametrize("bad", [{"mode": "both"}, {"occlusion": "magic"}, {"l1": -1.0}, {"swapp": True},
+@pytest.mark.parametrize("bad", [{"mode": "both"}, {"occlusion": "magic"}, {"l1": -1.0}, {"l3": -0.5}, {"swapp": True},
                                  {"photometric": False, "smoothness": False, "augmentation": False}])
 def test_bad_switches_are_clear_errors(bad):
     with pytest.raises(coteach.CoTeachError):
         coteach.CoTeachConfig.from_dict(bad)
+
+
+def test_occluded_pixel_prior_needs_a_prior_in_the_batch():
+    ds = LayeredPairs(1)
+    batch = {k: v for k, v in batch_of(ds, [0]).items() if k in ("left", "right")}
+    net = small_nets(1)[0]
+    with pytest.raises(coteach.CoTeachError, match="prior"):
+        coteach.coteach_step([net], [torch.optim.Adam(net.parameters())], batch, 1.0,
+                             coteach.CoTeachConfig(mode="single", l3=0.1), AugmentConfig(), torch.Generator())
 
 
 def test_supervised_mode_needs_ground_truth():

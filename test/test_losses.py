@@ -136,3 +136,15 @@ def test_no_gradient_reaches_occlusion_or_augmentation_masks():
     assert occ.grad is None and occ_t.grad is None and target.grad is None
     assert disp.grad is not None and disp.grad.abs().sum() > 0
     assert pred.grad is not None and pred.grad.abs().sum() > 0
+
+
+def test_prior_loss_pulls_only_the_weighted_pixels_toward_the_prior():
+    prior = torch.full((1, 1, 4, 6), 3.0)
+    weight = torch.zeros(1, 1, 4, 6)
+    weight[..., :2] = 1.0  # the pixels the occlusion mask drops from L_ph
+    disp = torch.zeros(1, 1, 4, 6, requires_grad=True)
+    loss = losses.prior_loss(disp, prior, weight)
+    loss.backward()
+    assert loss.item() == pytest.approx((3.0 - 0.5) * 8 / 24)  # smooth-L1 of 3 px on 8 of 24 pixels
+    assert (disp.grad[..., :2] < 0).all() and (disp.grad[..., 2:] == 0).all()  # descent raises them toward 3
+    assert losses.prior_loss(prior.clone(), prior, weight).item() == 0.0

@@ -226,3 +226,21 @@ def test_provenance_names_the_training_folders(tmp_path):
     ds = ConcatDataset([FolderStereoDataset(a), Subset(SyntheticStereoDataset(3, seed=7), [0, 1])])
     text = trainer.describe_dataset(ds)
     assert f"synthetic folder {a} (2 pairs)" in text and "3 synthetic scenes (seed 7" in text and "2 of them" in text
+
+
+def test_occluded_pixel_prior_is_a_frozen_copy_of_the_start(tmp_path):
+    ds = LayeredPairs(16)
+    on = trainer.train(tiny_cfg("schedule.steps=3", "coteach.l3=1.0", "checkpoint.every=1"), ds, out_dir=tmp_path / "on")
+    rows = [r for r in on.history if "pr_A" in r]
+    assert rows and all(r["pr_A"] >= 0 for r in rows) and any(r["pr_A"] > 0 for r in rows)
+    state = torch.load(tmp_path / "on" / "state.pt", weights_only=True)
+    torch.manual_seed(0)  # network A's initialisation in the trainer (seed 0): the prior must still be it
+    from cot_stereo_ros.models import build_model
+
+    start = build_model("fast", max_disp=16).state_dict()
+    assert all(torch.equal(v, start[k]) for k, v in state["prior"].items())
+    assert not all(torch.equal(v, start[k]) for k, v in state["nets"][0].items())  # A itself moved
+    off = trainer.train(tiny_cfg("schedule.steps=1"), ds, out_dir=tmp_path / "off")
+    assert all(r.get("pr_A", 0.0) == 0.0 for r in off.history)
+    with pytest.raises(trainer.TrainError, match="l3"):
+        trainer.train(tiny_cfg("coteach.l3=-1"), ds, out_dir=tmp_path / "bad")

@@ -49,6 +49,7 @@ class CoTeachConfig:
     augmentation: bool = True
     l1: float = 0.1  # smoothness weight (README "Training" says how it was picked)
     l2: float = 0.01  # data-augmentation weight
+    l3: float = 0.0  # occluded-pixel prior weight (not in the paper; needs batch["prior"]); 0: off
     alpha: float = 0.85
     smooth_normalize: bool = True
     smooth_order: int = 1  # 1: the paper's first-order L_sm; 2: second-order (zero on planes)
@@ -75,8 +76,8 @@ class CoTeachConfig:
             raise CoTeachError("at least one of photometric, smoothness, augmentation must be on")
         if out.smooth_order not in (1, 2):
             raise CoTeachError(f"smooth_order must be 1 or 2, got {out.smooth_order!r}")
-        if out.l1 < 0 or out.l2 < 0 or not 0.0 <= out.alpha <= 1.0:
-            raise CoTeachError(f"need l1, l2 >= 0 and alpha in [0, 1], got {out.l1}, {out.l2}, {out.alpha}")
+        if out.l1 < 0 or out.l2 < 0 or out.l3 < 0 or not 0.0 <= out.alpha <= 1.0:
+            raise CoTeachError(f"need l1, l2, l3 >= 0 and alpha in [0, 1], got {out.l1}, {out.l2}, {out.l3}, {out.alpha}")
         return out
 
     @property
@@ -129,13 +130,16 @@ def apply_threshold(O: torch.Tensor, R: float) -> torch.Tensor:
     return torch.where(O > R, torch.ones_like(O), O)
 
 
-def hybrid_loss(left, right, own: Outputs, O: torch.Tensor, O_t: torch.Tensor | None, cfg: CoTeachConfig) -> dict[str, torch.Tensor]:
-    """Lines 6-7: ``L_ph(I_l, I_r, D, O) + l1 L_sm(I_l, D) + l2 L_da(D~, D~*, O~)`` (O, O~ maybe the peer's)."""
+def hybrid_loss(left, right, own: Outputs, O: torch.Tensor, O_t: torch.Tensor | None, cfg: CoTeachConfig,
+                prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Lines 6-7: ``L_ph(I_l, I_r, D, O) + l1 L_sm(I_l, D) + l2 L_da(D~, D~*, O~)`` (O, O~ maybe the peer's),
+    plus ``l3 L_prior(D, prior, O)`` when ``cfg.l3`` > 0."""
     zero = own.D.new_zeros(())
     ph = losses.photometric_loss(left, right, own.D, O, cfg.alpha, cfg.mask_out_of_view) if cfg.photometric else zero
     sm = losses.smoothness_loss(left, own.D, cfg.smooth_normalize, cfg.smooth_order) if cfg.smoothness else zero
     da = losses.augmentation_loss(own.D_t, own.D_t_star, O_t) if cfg.augmentation else zero
-    return {"loss": ph + cfg.l1 * sm + cfg.l2 * da, "ph": ph, "sm": sm, "da": da}
+    pr = losses.prior_loss(own.D, prior, O) if cfg.l3 > 0 else zero
+    return {"loss": ph + cfg.l1 * sm + cfg.l2 * da + cfg.l3 * pr, "ph": ph, "sm": sm, "da": da, "pr": pr}
 
 
 def coteach_losses(
@@ -148,12 +152,15 @@ def coteach_losses(
 ) -> tuple[list[dict[str, torch.Tensor]], list[Outputs], list[torch.Tensor]]:
     """Algorithm 1, lines 4-7: each network's loss terms, its outputs, its thresholded O."""
     left, right = batch["left"], batch["right"]
+    prior = batch.get("prior")
+    if cfg.l3 > 0 and prior is None:
+        raise CoTeachError("coteach.l3 > 0 needs a 'prior' disparity in the batch (the trainer adds it)")
     params = augment.sample(aug_cfg, (left.shape[0], *left.shape[-2:]), generator, left.device) if cfg.augmentation else None
     aug_pair = augment.transform_images(params, left, right) if params is not None else None
     out = [forward_outputs(net, left, right, params, aug_pair, cfg) for net in nets]  # line 4
     occ = [apply_threshold(o.O, R) if cfg.dynamic_threshold else o.O for o in out]  # line 5
     peer = [1, 0] if (cfg.swap and len(nets) == 2) else list(range(len(nets)))  # the swap
-    terms = [hybrid_loss(left, right, out[i], occ[peer[i]], out[peer[i]].O_t, cfg) for i in range(len(nets))]  # 6-7
+    terms = [hybrid_loss(left, right, out[i], occ[peer[i]], out[peer[i]].O_t, cfg, prior) for i in range(len(nets))]  # 6-7
     return terms, out, occ
 
 

@@ -122,6 +122,13 @@ def augmentation_loss(target: torch.Tensor, pred: torch.Tensor, weight: torch.Te
     return (smooth_l1(target.detach() - pred) * w).sum() / w.sum().clamp_min(_EPS)
 
 
+def prior_loss(disp: torch.Tensor, prior: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 of ``disp - prior`` weighted by ``weight`` (the occlusion map that drops pixels from
+    L_ph), averaged over all pixels: holds the pixels no photometric signal reaches near a fixed
+    network's estimate (not in the paper; ``coteach.l3``)."""
+    return (smooth_l1(disp - prior.detach()) * weight.detach()).mean()
+
+
 def supervised_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
     """Smooth-L1 of ``pred - gt`` averaged over pixels with ground truth (synthetic pretraining)."""
     if valid is None:

@@ -388,6 +388,7 @@ def train(
             for opt, sd in zip(opts, state["opts"]):
                 opt.load_state_dict(sd)
         models = nets
+        prior_net = _prior_network(models[0], ct.l3, state)
         emas = _weight_averages(models, opt_cfg.get("ema"), state)
         saved = [e.module for e in emas] if emas else models  # what is validated and written out
         if world > 1:
@@ -427,6 +428,7 @@ def train(
                 "format": STATE_FORMAT, "version": STATE_VERSION, "step": step, "total_steps": total,
                 "config": cfg, "nets": [m.state_dict() for m in models], "opts": [o.state_dict() for o in opts],
                 "emas": [e.state_dict() for e in emas] if emas else None,
+                "prior": prior_net.state_dict() if prior_net is not None else None,
                 "history": history, "elapsed": elapsed0 + time.monotonic() - t0,
             })
             _save_network_a(out_dir / "network_a.pt", saved[0], cfg, train_set, step, extra)
@@ -447,6 +449,9 @@ def train(
                 for opt in opts:
                     for group in opt.param_groups:
                         group["lr"] = lr_at(step)
+                if prior_net is not None:
+                    with torch.no_grad():
+                        batch_data["prior"] = prior_net(batch_data["left"], batch_data["right"])
                 gen = torch.Generator(device=device).manual_seed(seed * 1_000_003 + step * 31 + rank)
                 logs = coteach_step(nets, opts, batch_data, R_at(step), ct, acfg, gen)
                 for avg, model in zip(emas, models):
@@ -502,6 +507,19 @@ def _weight_averages(models: Sequence[torch.nn.Module], decay: Any, state: Mappi
         for e, sd in zip(emas, state["emas"]):
             e.load_state_dict(sd)
     return emas
+
+
+def _prior_network(model: torch.nn.Module, weight: float, state: Mapping[str, Any] | None) -> torch.nn.Module | None:
+    """``coteach.l3``: a frozen copy of network A as it starts (the init checkpoint), whose disparity
+    the occluded-pixel prior holds the dropped pixels near; kept in ``state.pt`` for resume. None when off."""
+    if weight <= 0:
+        return None
+    prior = copy.deepcopy(model).eval()
+    if state is not None and state.get("prior") is not None:
+        prior.load_state_dict(state["prior"])
+    for p in prior.parameters():
+        p.requires_grad_(False)
+    return prior
 
 
 def _agree_stop(local: bool, world: int, device: torch.device) -> bool:
