@@ -172,22 +172,15 @@ def test_bad_switches_are_clear_errors(bad):
         coteach.CoTeachConfig.from_dict(bad)
 
 
-def test_occluded_pixel_prior_needs_a_prior_in_the_batch():
+@pytest.mark.parametrize("cfg, missing", [(coteach.CoTeachConfig(mode="supervised"), "ground-truth"),
+                                          (coteach.CoTeachConfig(mode="single", l3=0.1), "prior")])
+def test_a_step_without_the_batch_entry_its_mode_needs_is_a_clear_error(cfg, missing):
     ds = LayeredPairs(1)
     batch = {k: v for k, v in batch_of(ds, [0]).items() if k in ("left", "right")}
     net = small_nets(1)[0]
-    with pytest.raises(coteach.CoTeachError, match="prior"):
-        coteach.coteach_step([net], [torch.optim.Adam(net.parameters())], batch, 1.0,
-                             coteach.CoTeachConfig(mode="single", l3=0.1), AugmentConfig(), torch.Generator())
-
-
-def test_supervised_mode_needs_ground_truth():
-    ds = LayeredPairs(1)
-    batch = {k: v for k, v in batch_of(ds, [0]).items() if k in ("left", "right")}
-    net = small_nets(1)[0]
-    with pytest.raises(coteach.CoTeachError, match="ground-truth"):
-        coteach.coteach_step([net], [torch.optim.Adam(net.parameters())], batch, 1.0,
-                             coteach.CoTeachConfig(mode="supervised"), AugmentConfig(), torch.Generator())
+    with pytest.raises(coteach.CoTeachError, match=missing):
+        coteach.coteach_step([net], [torch.optim.Adam(net.parameters())], batch, 1.0, cfg, AugmentConfig(),
+                             torch.Generator())
 
 
 def test_supervised_stage_weights_supervise_every_stage():
