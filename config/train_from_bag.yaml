@@ -28,15 +28,16 @@ steps: auto             # optimiser steps; auto: as many as fit in time_budget_s
                         # 3-step calibration run on this machine (printed), between min_steps and max_steps
 time_budget_s: 900      # training time budget (15 min); training also stops when it runs out
 min_steps: 1
-max_steps: 150          # from the shipped weights, short adaptation measured best: 150 steps lowered D1 on the
-                        # shifted domain, 495 raised it (occluded pixels drift; docs/BENCHMARKS.md). With
-                        # --init scratch give --steps N (thousands) or --set max_steps=N
+max_steps: 500          # measured up to 495 steps from the shipped weights (docs/BENCHMARKS.md, "occluded-pixel
+                        # prior"); with --init scratch give --steps N (thousands) or --set max_steps=N
 train:                  # overrides of config/train.yaml (schedule.steps / budget.time_s come from above)
   coteach:              # co-teaching of A and B (swap, dynamic threshold) on L_ph: chosen by experiment, see
-    smoothness: false   # docs/BENCHMARKS.md "Adaptation: what hurt D1": from pretrained weights L_sm and L_da
-    augmentation: false # (above all its noise patches) raised D1; L_ph alone (Table 1 row d) did least harm,
-    occlusion: union    # and with the union occlusion mask (range map or left-right check) and a weight
-  optim:                # average it lowered D1 on held-out scenes of the shifted domain
+    smoothness: false   # docs/BENCHMARKS.md "Adaptation": from pretrained weights L_sm and L_da (above all
+    augmentation: false # its noise patches) raised D1; L_ph alone (Table 1 row d) did least harm, and with
+    occlusion: union    # the union occlusion mask (range map or left-right check) and a weight average it
+    l3: 0.1             # lowered D1 on held-out shifted scenes; the occluded-pixel prior (best of 0.1 / 1.0)
+                        # holds the pixels L_ph cannot see near the starting network (without it they drift)
+  optim:
     lr: 1.0e-4          # the paper's rate
     lr_final_ratio: 0.01  # decay to 1 %: best of 1.0 / 0.1 / 0.01 on the shifted drive (docs/BENCHMARKS.md)
     ema: 0.98           # save the moving average of the weights (damps small-batch noise)
