@@ -319,7 +319,7 @@ def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path 
 
     from cot_stereo_ros.training.trainer import train
 
-    lo, hi = int(cfg.get("min_steps", 1)), int(cfg.get("max_steps", 2000))
+    lo, hi = int(cfg["min_steps"]), int(cfg["max_steps"])  # config/train_from_bag.yaml always supplies both
     spec = cfg.get("steps", "auto")
     if spec not in (None, "auto"):
         try:

@@ -388,7 +388,7 @@ def train(
             for opt, sd in zip(opts, state["opts"]):
                 opt.load_state_dict(sd)
         models = nets
-        prior_net = _prior_network(models[0], ct.l3, state)
+        prior_net = _prior_network(models[0], ct.l3 if ct.mode != "supervised" else 0.0, state)  # no L_ph there
         emas = _weight_averages(models, opt_cfg.get("ema"), state)
         saved = [e.module for e in emas] if emas else models  # what is validated and written out
         if world > 1:
