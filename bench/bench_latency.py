@@ -76,7 +76,8 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int) -> dict:
         torch.manual_seed(0)
         model = build_model(cfg["backbone"])
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
-                              occlusion="range" if cfg.get("occlusion") else "none")
+                              occlusion="range" if cfg.get("occlusion") else "none",
+                              fill_inconsistent=bool(cfg.get("fill")))
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
         label = engine.describe()
     base_rss = _rss_mb()
@@ -112,6 +113,8 @@ def _configs(args) -> list[tuple[str, dict]]:
                     out.append((size, {"kind": "model", "backbone": backbone, "backend": backend, **sc}))
                 if backbone == "fast":
                     out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True, **sc}))
+                    out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
+                                       "fill": True, **sc}))  # disparity_node's defaults
     return out
 
 
@@ -121,7 +124,8 @@ def _name(cfg: dict) -> str:
     if cfg["kind"] == "bm":
         return "OpenCV StereoBM (128 disp, block 15)"
     scale = f" @ scale {cfg['scale']:g}" if cfg.get("scale", 1.0) != 1.0 else ""
-    return f"{cfg['backbone']} / {cfg['backend']}{scale}" + (" + occlusion (2-view pass)" if cfg.get("occlusion") else "")
+    extra = (" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
+    return f"{cfg['backbone']} / {cfg['backend']}{scale}{extra}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,6 +10,7 @@ disparity_node:
     device: cpu               # cpu | cuda | cuda:N | auto
     threads: 0                # CPU threads for inference; 0 = library default
     scale: 1.0                # inference scale in [0.1, 1]; disparity is returned at input resolution
+    fill_inconsistent: true   # left-right check + background fill of failing pixels (costs the right-view pass)
     image_transport: raw      # raw (Image) | compressed (CompressedImage on <topic>/compressed)
     # --- synchronisation (names as stereo_image_proc's disparity node; runtime) ---
     approximate_sync: false   # false: identical stamps; true: within the tolerance below

@@ -4,7 +4,9 @@ numpy in (HxWx3 or NxHxWx3 uint8 RGB, left and right), numpy out (float32 dispar
 occlusion at input resolution). Steps: validate, to [0, 1] float, optionally resize by ``scale``,
 run the network (PyTorch on CPU or CUDA with fp16 autocast, or ONNX Runtime), the right-view
 pass batched with the left one when occlusion is wanted, resize back (disparity values times the
-width ratio), occlusion from :mod:`cot_stereo_ros.occlusion`.
+width ratio), occlusion from :mod:`cot_stereo_ros.occlusion`. With ``fill_inconsistent`` the
+pixels that fail the left-right consistency check (mismatches and occlusions) take the smaller of
+their valid row neighbours (``metrics.kitti_fill``: background is extended into occluded bands).
 
 ONNX: :func:`export_onnx` writes a graph for one padded input size (H, W rounded up to the
 model's ``size_divisor``) with a dynamic batch axis; the engine pads the input (edge replicate,
@@ -27,9 +29,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .metrics import kitti_fill
 from .models import StereoModel, default_checkpoint_path, load_checkpoint
 from .models.registry import build_model
-from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion
+from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion, lr_check_occlusion
 
 BACKENDS = ("torch", "onnxruntime")
 OCCLUSION = (*OCCLUSION_METHODS, "none")
@@ -203,11 +206,14 @@ class StereoEngine:
     docs/BENCHMARKS.md), for torch's OpenMP and, by this engine, for ONNX Runtime too.
     ``scale`` in (0, 1]: run on images resized by ``scale`` (disparity values are multiplied by the
     width ratio and the maps resized back). ``occlusion``: "range" | "lrcheck" | "union" | "none".
+    ``fill_inconsistent``: replace the disparity of pixels that fail the left-right check by their
+    background row neighbour (needs the right-view pass on every call; see docs/BENCHMARKS.md).
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
                  device: str = "cpu", threads: int | None = None, scale: float = 1.0,
-                 occlusion: str = "range", onnx_path: str | os.PathLike | None = None) -> None:
+                 occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
+                 fill_inconsistent: bool = False) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -216,7 +222,10 @@ class StereoEngine:
             raise ValueError(f"scale must be in (0, 1], got {scale!r}")
         if threads is not None and (not isinstance(threads, int) or threads < 0):
             raise ValueError(f"threads must be a non-negative integer or None, got {threads!r}")
+        if not isinstance(fill_inconsistent, bool):
+            raise ValueError(f"fill_inconsistent must be True or False, got {fill_inconsistent!r}")
         self.backend, self.occlusion, self.scale = backend, occlusion, float(scale)
+        self.fill_inconsistent = fill_inconsistent
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
         if backend == "onnxruntime" and self.device.type != "cpu":
@@ -265,9 +274,10 @@ class StereoEngine:
         threads = f", {self.threads} threads" if self.threads else ""
         amp = " fp16" if self.device.type == "cuda" else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
+        fill = "; left-right fill" if self.fill_inconsistent else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
-                f"occlusion {self.occlusion}")
+                f"occlusion {self.occlusion}{fill}")
 
     # -- inference -------------------------------------------------------------------------------
     def _run(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
@@ -287,6 +297,7 @@ class StereoEngine:
         """
         lnp, rnp, batched = _validate(left, right)
         want_occ = self.occlusion != "none" and occlusion is not False
+        two_views = want_occ or self.fill_inconsistent
         n, h, w, _ = lnp.shape
         hs, ws = h, w
         if self.scale < 1.0:  # area-averaged resize of the uint8 images (OpenCV: 3-5x cheaper than torch's antialias)
@@ -295,13 +306,18 @@ class StereoEngine:
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).float().div_(255.0)  # noqa: E731
         lt, rt = to_t(lnp), to_t(rnp)
         with self._lock, torch.inference_mode():
-            if want_occ:  # right view = flip(net(flip(R), flip(L))), batched with the left pass
+            occ = None
+            if two_views:  # right view = flip(net(flip(R), flip(L))), batched with the left pass
                 disp = self._run(torch.cat((lt, rt.flip(-1)), 0), torch.cat((rt, lt.flip(-1)), 0)).float().cpu()
                 d_left, d_right = disp[:n], disp[n:].flip(-1)
-                occ = estimate_occlusion(d_left, d_right, self.occlusion)
+                if want_occ:
+                    occ = estimate_occlusion(d_left, d_right, self.occlusion)
             else:
-                d_left, occ = self._run(lt, rt).float().cpu(), None
+                d_left = self._run(lt, rt).float().cpu()
         disp_np = d_left[:, 0].numpy().astype(np.float32, copy=False)
+        if self.fill_inconsistent:
+            consistent = lr_check_occlusion(d_left, d_right)[:, 0].numpy() < 0.5
+            disp_np = np.stack([kitti_fill(d, ok) for d, ok in zip(disp_np, consistent)])
         occ_np = occ[:, 0].numpy().astype(np.float32, copy=False) if occ is not None else None
         if (hs, ws) != (h, w):
             disp_np = _resize_batch(disp_np, w, h, cv2.INTER_LINEAR) * np.float32(w / ws)

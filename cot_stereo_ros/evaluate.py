@@ -63,10 +63,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--num-disp", type=int, default=128, help="disparity range of the baselines (default 128)")
     p.add_argument("--scale", type=float, default=1.0,
                    help="run the network on images resized by this factor in (0, 1] (disparity scored at full size)")
+    p.add_argument("--fill-inconsistent", action="store_true",
+                   help="fill pixels that fail the left-right check with their background neighbour, to score "
+                        "what disparity_node publishes by default (off: the network alone)")
     return p
 
 
-def _model_method(checkpoint: str | None, device: str, scale: float = 1.0) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
+def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
+                  fill_inconsistent: bool = False) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
     try:
         from cot_stereo_ros.engine import StereoEngine
     except ImportError as exc:
@@ -81,7 +85,7 @@ def _model_method(checkpoint: str | None, device: str, scale: float = 1.0) -> Ca
         path = Path(checkpoint)
         if not path.is_file():
             raise EvaluateError(f"--checkpoint {path}: no such file")
-    engine = StereoEngine(checkpoint=str(path), device=device, scale=scale)
+    engine = StereoEngine(checkpoint=str(path), device=device, scale=scale, fill_inconsistent=fill_inconsistent)
 
     def run(pair: StereoPair) -> tuple[np.ndarray, np.ndarray | None]:
         out = engine.infer(pair.left, pair.right)
@@ -158,9 +162,9 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: str | None = None,
              layout: str | None = None, max_pairs: int | None = None, panels: str | Path | None = None,
              device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print,
-             scale: float = 1.0) -> dict[str, Any]:
+             scale: float = 1.0, fill_inconsistent: bool = False) -> dict[str, Any]:
     """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}.
-    ``scale``: the network's inference scale (see ``StereoEngine``)."""
+    ``scale``, ``fill_inconsistent``: the network's inference options (see ``StereoEngine``)."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise EvaluateError(f"unknown method(s) {', '.join(unknown) or '(none given)'} (known: {', '.join(METHODS)})")
@@ -171,7 +175,8 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")
-    runners = {m: (_model_method(checkpoint, device, scale) if m == "model" else _baseline_method(m, num_disp)) for m in methods}
+    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent) if m == "model"
+                   else _baseline_method(m, num_disp)) for m in methods}
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
     per_pair = []
     n = 0
@@ -202,6 +207,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
         raise EvaluateError(f"{dataset}: no pair with ground truth")
     log(f"{reader.layout}: {n} pair(s) from {dataset}")
     return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "scale": scale,
+            "fill_inconsistent": fill_inconsistent,
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
 
@@ -222,7 +228,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     res = evaluate(args.dataset, methods, args.checkpoint, args.layout, args.max_pairs, args.panels, args.device,
-                   args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale)
+                   args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale,
+                   fill_inconsistent=args.fill_inconsistent)
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:

@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion-format", choices=("probability", "mask"), default="probability",
                    help="occlusion as 32FC1 probability or mono8 mask")
     p.add_argument("--occlusion-threshold", type=float, default=0.5, help="mask threshold")
+    p.add_argument("--fill-inconsistent", action=argparse.BooleanOptionalAction, default=True,
+                   help="fill pixels that fail the left-right check with their background neighbour (default on, "
+                        "as in disparity_node)")
     p.add_argument("--depth", action="store_true", help="also write <ns>/depth (REP-118, needs camera_info)")
     p.add_argument("--color", action="store_true", help="also write <ns>/disparity_image (colourised, rgb8)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -105,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             checkpoint = Path(args.checkpoint)
             if not checkpoint.is_file():
                 raise InferBagError(f"--checkpoint {checkpoint}: no such file")
-        engine = StereoEngine(checkpoint=str(checkpoint), device=args.device)
+        engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=args.fill_inconsistent)
         max_disp = float(getattr(engine, "max_disp", None) or getattr(getattr(engine, "model", None), "max_disp", 192.0))
         options = OutputOptions(disparity_range=max_disp, occlusion_format=args.occlusion_format,
                                 occlusion_threshold=args.occlusion_threshold)

@@ -77,6 +77,30 @@ def test_engine_occlusion_uses_the_flipped_swapped_pass():
     assert np.all(out.occlusion[:, :4] == 1) and np.all(out.occlusion[:, 4:] == 0)
 
 
+class _LeftBlob(_Const):
+    """4 px everywhere, except a 20 px patch in the FIRST image of the batch (the left view's pass):
+    the right view (second image) does not confirm it."""
+
+    def predict(self, left, right, all_stages=False):
+        d = torch.full_like(left[:, :1], 4.0)
+        d[0, :, 5:12, 15:25] = 20.0
+        return [d] if all_stages else d
+
+
+@pytest.mark.parametrize("occlusion", ["none", "range"])
+def test_fill_inconsistent_replaces_what_the_right_view_does_not_confirm(occlusion):
+    pair = _pair(20, 40)
+    raw = StereoEngine(_LeftBlob(), occlusion=occlusion).infer(*pair).disparity
+    assert np.all(raw[5:12, 15:25] == 20.0)
+    engine = StereoEngine(_LeftBlob(), occlusion=occlusion, fill_inconsistent=True)
+    out = engine.infer(*pair)
+    assert np.allclose(out.disparity, 4.0)  # the patch and the left border (x < d) take the background
+    assert (out.occlusion is None) == (occlusion == "none")
+    assert "left-right fill" in engine.describe()
+    with pytest.raises(ValueError, match="fill_inconsistent"):
+        StereoEngine(_Const(), fill_inconsistent="yes")
+
+
 def test_scale_resizes_and_scales_disparity_values():
     engine = StereoEngine(_Const(), scale=0.5, occlusion="none")
     out = engine.infer(*_pair(40, 80))

@@ -77,6 +77,9 @@ PARAMS: dict[str, _Spec] = {
     "scale": _Spec("inference scale: the network sees images resized by this factor; disparity is "
                    "rescaled to the input resolution, so f and the published disparity stay consistent", True,
                    range=(0.1, 1.0)),
+    "fill_inconsistent": _Spec("replace the disparity of pixels that fail the left-right consistency check "
+                               "(occluded bands, mismatches) by their background row neighbour; runs the "
+                               "right-view pass on every frame", True),
     "image_transport": _Spec("raw: sensor_msgs/Image on left|right/image_rect; compressed: "
                              "sensor_msgs/CompressedImage on <image topic>/compressed", True, ("raw", "compressed")),
     "approximate_sync": _Spec("false: left/right stamps must be identical; true: within the tolerance"),
@@ -297,7 +300,7 @@ class DisparityNode(Node):
         try:
             return StereoEngine(checkpoint=p("checkpoint") or None, backend=p("backend"), device=p("device"),
                                 threads=p("threads") or None, scale=p("scale"), occlusion=p("occlusion.method"),
-                                onnx_path=p("onnx_path") or None)
+                                onnx_path=p("onnx_path") or None, fill_inconsistent=p("fill_inconsistent"))
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None
