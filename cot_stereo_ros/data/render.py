@@ -102,6 +102,8 @@ class _ViewForms:
     SD: np.ndarray  # (L, 3) texel s times d
     TD: np.ndarray  # (L, 3) texel t times d
     ok: np.ndarray  # (L,) bool
+    height: int     # image rows
+    spans: dict = dataclasses.field(default_factory=dict)  # layer -> row spans of every image row (_row_spans)
 
 
 def _view_forms(layers: list[_Layer], cam_x: float, rig: StereoRig) -> _ViewForms:
@@ -109,7 +111,7 @@ def _view_forms(layers: list[_Layer], cam_x: float, rig: StereoRig) -> _ViewForm
     C = np.array([cam_x, 0.0, 0.0])
     if not layers:
         z = np.zeros((0, 3))
-        return _ViewForms(z, z, z, z, z, np.zeros(0, bool))
+        return _ViewForms(z, z, z, z, z, np.zeros(0, bool), rig.height)
     O = np.stack([L.O for L in layers])
     n = np.stack([L.n for L in layers])
     U = np.stack([L.U for L in layers])
@@ -132,7 +134,7 @@ def _view_forms(layers: list[_Layer], cam_x: float, rig: StereoRig) -> _ViewForm
     off = np.array([s.offset for s in src])
     SD = dens * (np.cos(rot) * UD - np.sin(rot) * VD) + off[:, :1] * D
     TD = dens * (np.sin(rot) * UD + np.cos(rot) * VD) + off[:, 1:] * D
-    return _ViewForms(D, UD, VD, SD, TD, ok)
+    return _ViewForms(D, UD, VD, SD, TD, ok, rig.height)
 
 
 def _shape_mask(s: Surface, u: np.ndarray, v: np.ndarray) -> np.ndarray | None:
@@ -160,22 +162,35 @@ def _shape_mask(s: Surface, u: np.ndarray, v: np.ndarray) -> np.ndarray | None:
     raise ValueError(f"unknown surface shape {s.shape!r}")
 
 
-def _row_spans(forms: _ViewForms, i: int, ys: np.ndarray, size: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Per row y, the x interval [xl, xr] where the ray hits the patch's rectangle in front of the
-    camera: d > 0, 0 <= u*d <= Lu*d, 0 <= v*d <= Lv*d. Each condition is affine in the pixel,
-    A x + B(y) >= 0, so per row it bounds x from one side (float64, rows only)."""
-    Lu, Lv = size
-    D, UD, VD = forms.D[i], forms.UD[i], forms.VD[i]
-    G = np.stack([D, UD, Lu * D - UD, VD, Lv * D - VD])  # (5, 3): A, b, c
-    y = ys.astype(np.float64).reshape(1, -1)
-    B = G[:, 1:2] * y + G[:, 2:3]  # (5, rows)
-    A = G[:, 0:1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        bound = -B / A
-    lo = np.where(A > 0, bound, -np.inf).max(axis=0)
-    hi = np.where(A < 0, bound, np.inf).min(axis=0)
-    hi = np.where(((A == 0) & (B < 0)).any(axis=0), -np.inf, hi)  # x-independent condition fails
-    return lo[:, None], hi[:, None]
+def _row_spans(forms: _ViewForms, i: int, y0: int, y1: int, size: tuple[float, float],
+               height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per row y in [y0, y1], the x interval [xl, xr] where the ray hits the patch's rectangle in
+    front of the camera: d > 0, 0 <= u*d <= Lu*d, 0 <= v*d <= Lv*d. Each condition is affine in the
+    pixel, A x + B(y) >= 0, so per row it bounds x from one side (float64, rows only).
+
+    Computed once per layer and view for all ``height`` rows (the z-buffer and the occlusion test
+    ask for the same layer) and returned as float32 (rows x 1) bounds rounded inwards (xl up, xr
+    down to the nearest float32), so that a float32 x compares exactly as against the float64
+    bounds, at float32 speed."""
+    if i not in forms.spans:
+        Lu, Lv = size
+        D, UD, VD = forms.D[i], forms.UD[i], forms.VD[i]
+        G = np.stack([D, UD, Lu * D - UD, VD, Lv * D - VD])  # (5, 3): A, b, c
+        y = np.arange(height, dtype=np.float32).astype(np.float64).reshape(1, -1)
+        B = G[:, 1:2] * y + G[:, 2:3]  # (5, rows)
+        A = G[:, 0:1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = -B / A
+        lo = np.where(A > 0, bound, -np.inf).max(axis=0)
+        hi = np.where(A < 0, bound, np.inf).min(axis=0)
+        hi = np.where(((A == 0) & (B < 0)).any(axis=0), -np.inf, hi)  # x-independent condition fails
+        with np.errstate(over="ignore"):
+            lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+        lo32 = np.where(lo32 < lo, np.nextafter(lo32, np.float32(np.inf)), lo32)
+        hi32 = np.where(hi32 > hi, np.nextafter(hi32, np.float32(-np.inf)), hi32)
+        forms.spans[i] = (lo32[:, None], hi32[:, None])
+    lo, hi = forms.spans[i]
+    return lo[y0:y1 + 1], hi[y0:y1 + 1]
 
 
 SPAN_MIN_AREA = 4096  # pixels: larger blocks test coverage by row spans, smaller ones per pixel
@@ -189,7 +204,7 @@ def _coverage(L: _Layer, forms: _ViewForms, i: int, x: np.ndarray, ys: np.ndarra
     Lu, Lv = s.size
     ud = vd = None
     if d.size >= SPAN_MIN_AREA:
-        lo, hi = _row_spans(forms, i, ys, s.size)
+        lo, hi = _row_spans(forms, i, int(ys[0, 0]), int(ys[-1, 0]), s.size, forms.height)
         cov = (x >= lo) & (x <= hi)
     else:
         ud, vd = _affine(forms.UD[i], x, ys), _affine(forms.VD[i], x, ys)
@@ -304,9 +319,9 @@ def _remap_flat(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray
 CHUNK = 1 << 15  # pixels per shading chunk: temporaries stay in cache
 
 
-def _shade_view(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, boxes: list, rig: StereoRig,
+def _shade_view(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, rig: StereoRig,
                 world: World, R_cw: np.ndarray, atlas: TextureAtlas, lod_bias: float) -> np.ndarray:
-    """Radiance (HxWx3 float32) of one view from its z-buffer (layer ids, bounding boxes)."""
+    """Radiance (HxWx3 float32) of one view from its z-buffer (layer ids)."""
     H, W = ids.shape
     f, cx, cy = rig.fx, rig.cx, rig.cy
     flat = ids.ravel()
@@ -336,7 +351,7 @@ def _shade_view(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, boxes:
         for k in range(3):
             planes[k][sky] = col[:, k]
     if layers:
-        _shade_surfaces(layers, forms, ids, boxes, planes, rig, atlas, lod_bias)
+        _shade_surfaces(layers, forms, ids, planes, rig, atlas, lod_bias)
     return cv2.merge([p.reshape(H, W) for p in planes])
 
 
@@ -396,20 +411,32 @@ def _sample_atlas(atlas: TextureAtlas, s: np.ndarray, t: np.ndarray, lod: np.nda
     k1 = key0 + l1
     sc1 = atlas.scales.take(l1)
     b = _remap_flat(atlas.image, ms * sc1 + atlas.x0m.take(k1), mt * sc1 + atlas.y0m.take(k1))
-    return [c + (b[:, k].astype(np.float32) - c) * frac for k, c in enumerate(ca)]
+    out = []
+    for k, c in enumerate(ca):  # c + (b - c) * frac, with frac float64 (lod - an integer level)
+        db = b[:, k].astype(np.float32)
+        db -= c
+        blend = db * frac
+        blend += c
+        out.append(blend)
+    return out
 
 
-def _shade_surfaces(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, boxes: list, planes: list[np.ndarray],
+def _shade_surfaces(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, planes: list[np.ndarray],
                     rig: StereoRig, atlas: TextureAtlas, lod_bias: float) -> None:
     """Shade every surface pixel of one view into ``planes`` (3 flat float32 channels): big surfaces one
-    by one over their own pixels (found inside their bounding box; constants stay scalars), small
+    by one over their own pixels (one stable sort of the layer ids lists them all; constants stay scalars), small
     ones together in one batch (constants gathered per pixel), which saves the per-surface call
     overhead."""
     W = rig.width
     X, Y = _pixel_coords(W, rig.height)
     n = len(layers)
     flat = ids.ravel()
-    counts = np.bincount(flat + 1, minlength=n + 1)[1:]
+    key = flat + 1  # 0 = sky, 1 + i = layer i
+    counts = np.bincount(key, minlength=n + 1)
+    # every layer's pixels in row-major order (texture access stays coherent) from one stable sort
+    by_layer = np.argsort(key.astype(np.uint16) if n < 65535 else key, kind="stable")
+    start = np.cumsum(counts)
+    counts, start = counts[1:], start[:-1]  # start[i]: first entry of layer i in by_layer
     bias = np.float32(lod_bias)
     src = [L.src for L in layers]
     tex = np.array([atlas.index[s.texture] for s in src], np.intp)
@@ -423,17 +450,19 @@ def _shade_surfaces(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, bo
 
     def finish(P: np.ndarray, col: list[np.ndarray], sc: Any, gc: Any) -> None:
         # colour * (grey + sat (c - grey)) = c * (sat colour) + grey * ((1 - sat) colour)
-        gray = (col[0] + col[1] + col[2]) * np.float32(1.0 / 3.0)
+        gray = col[0] + col[1]
+        gray += col[2]
+        gray *= np.float32(1.0 / 3.0)
         for k in range(3):
-            planes[k][P] = col[k] * sc[k] + gray * gc[k]
+            v = col[k] * sc[k]
+            v += gray * gc[k]
+            planes[k][P] = v
 
     is_small = (counts < SMALL_LAYER) & np.array([s.decal is None for s in src])
     for i in range(n):
         if counts[i] == 0 or is_small[i]:
             continue
-        x0, x1, y0, y1, _ = boxes[i]
-        yy, xx = np.nonzero(ids[y0:y1 + 1, x0:x1 + 1] == i)
-        order = (yy + y0) * W + (xx + x0)  # row-major: texture access stays coherent
+        order = by_layer[start[i]:start[i] + counts[i]]
         c = {"D": f32[0][i], "SD": f32[1][i], "TD": f32[2][i], "lmax": lmax[i], "w0": w0[i], "h0": h0[i],
              "key0": key0[i]}
         for c0 in range(0, order.size, CHUNK):
@@ -444,7 +473,7 @@ def _shade_surfaces(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, bo
                 col = _road_decal(col, forms, i, x, y, layers[i].decal_params)
             finish(P, col, satc[i], greyc[i])
     if (is_small & (counts > 0)).any():
-        P_all = np.flatnonzero(np.concatenate([[False], is_small])[flat + 1])  # sky (-1) maps to False
+        P_all = np.concatenate([by_layer[start[i]:start[i] + counts[i]] for i in np.flatnonzero(is_small & (counts > 0))])
         for c0 in range(0, P_all.size, CHUNK):
             P = P_all[c0:c0 + CHUNK]
             lid = flat[P].astype(np.intp)
@@ -668,7 +697,7 @@ def render_views(world: World, rig: StereoRig, R_cw: np.ndarray, C: np.ndarray, 
     def view(cam_x: float, k: int):
         forms = _view_forms(layers, cam_x, rig)
         d, ids, boxes = _zbuffer(layers, forms, cam_x, rig)
-        img = _shade_view(layers, forms, ids, boxes, rig, world, R_cw, atlas, lod_bias)
+        img = _shade_view(layers, forms, ids, rig, world, R_cw, atlas, lod_bias)
         if post is not None:
             img = post[k](img)
         return d, img, forms, boxes
