@@ -244,3 +244,27 @@ def test_folder_cli(tmp_path, capsys):
     with pytest.raises(ConfigError, match="unknown synthetic domain"):
         main([str(tmp_path / "e"), "--domain", "mars"])
     assert not (tmp_path / "e").exists()
+
+
+def test_float32_inwards_bounds_compare_like_the_float64_ones():
+    """The z-buffer compares float32 pixel coordinates against row-span bounds rounded to float32;
+    rounded inwards, no comparison may change (bounds just off float32 values, huge, infinite)."""
+    from cot_stereo_ros.data.render import float32_inwards
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(-50, 1300, 2000).astype(np.float32).astype(np.float64)
+    eps = np.abs(base) * 2.0 ** -30 + 1e-30  # far below a float32 step: between two float32 values
+    lo = np.concatenate([base - eps, base + eps, base, [-np.inf, np.inf, 1e300, -1e300]])
+    hi = lo[::-1].copy()
+    lo32, hi32 = float32_inwards(lo, hi)
+    assert lo32.dtype == hi32.dtype == np.float32
+    x = np.concatenate([base, np.nextafter(base.astype(np.float32), np.float32(np.inf)),
+                        np.nextafter(base.astype(np.float32), np.float32(-np.inf))]).astype(np.float32)
+    for name, b64, b32 in (("lo", lo, lo32), ("hi", hi, hi32)):
+        xs = x[None, :400]
+        ref = xs.astype(np.float64) >= b64[:, None] if name == "lo" else xs.astype(np.float64) <= b64[:, None]
+        got = xs >= b32[:, None] if name == "lo" else xs <= b32[:, None]
+        assert np.array_equal(ref, got), name
+    with np.errstate(over="ignore"):
+        naive = lo.astype(np.float32)  # plain rounding does change comparisons: the test can fail
+    assert not np.array_equal(x[None, :400] >= naive[:, None], x[None, :400].astype(np.float64) >= lo[:, None])

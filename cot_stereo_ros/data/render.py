@@ -162,6 +162,17 @@ def _shape_mask(s: Surface, u: np.ndarray, v: np.ndarray) -> np.ndarray | None:
     raise ValueError(f"unknown surface shape {s.shape!r}")
 
 
+def float32_inwards(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 interval bounds as float32: ``lo`` up to the smallest float32 >= lo, ``hi`` down to
+    the largest float32 <= hi. For every float32 x, ``lo <= x <= hi`` then reads the same with
+    either pair (x is compared exactly in float64; no float32 lies strictly between)."""
+    with np.errstate(over="ignore"):
+        lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+    lo32 = np.where(lo32 < lo, np.nextafter(lo32, np.float32(np.inf)), lo32)
+    hi32 = np.where(hi32 > hi, np.nextafter(hi32, np.float32(-np.inf)), hi32)
+    return lo32, hi32
+
+
 def _row_spans(forms: _ViewForms, i: int, y0: int, y1: int, size: tuple[float, float],
                height: int) -> tuple[np.ndarray, np.ndarray]:
     """Per row y in [y0, y1], the x interval [xl, xr] where the ray hits the patch's rectangle in
@@ -184,10 +195,7 @@ def _row_spans(forms: _ViewForms, i: int, y0: int, y1: int, size: tuple[float, f
         lo = np.where(A > 0, bound, -np.inf).max(axis=0)
         hi = np.where(A < 0, bound, np.inf).min(axis=0)
         hi = np.where(((A == 0) & (B < 0)).any(axis=0), -np.inf, hi)  # x-independent condition fails
-        with np.errstate(over="ignore"):
-            lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
-        lo32 = np.where(lo32 < lo, np.nextafter(lo32, np.float32(np.inf)), lo32)
-        hi32 = np.where(hi32 > hi, np.nextafter(hi32, np.float32(-np.inf)), hi32)
+        lo32, hi32 = float32_inwards(lo, hi)
         forms.spans[i] = (lo32[:, None], hi32[:, None])
     lo, hi = forms.spans[i]
     return lo[y0:y1 + 1], hi[y0:y1 + 1]
