@@ -173,30 +173,37 @@ def float32_inwards(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndar
     return lo32, hi32
 
 
-def _row_spans(forms: _ViewForms, i: int, y0: int, y1: int, size: tuple[float, float],
-               height: int) -> tuple[np.ndarray, np.ndarray]:
+def _compute_spans(forms: _ViewForms, idx: Sequence[int], sizes: np.ndarray) -> None:
+    """Row spans (see ``_row_spans``) of layers ``idx`` (sizes (K, 2): Lu, Lv) for every image row,
+    in one batch, into ``forms.spans``."""
+    i = np.asarray(idx, np.intp)
+    Lu, Lv = sizes[:, 0:1], sizes[:, 1:2]
+    D, UD, VD = forms.D[i], forms.UD[i], forms.VD[i]
+    G = np.stack([D, UD, Lu * D - UD, VD, Lv * D - VD], axis=1)  # (K, 5, 3): A, b, c
+    y = np.arange(forms.height, dtype=np.float32).astype(np.float64).reshape(1, 1, -1)
+    B = G[:, :, 1:2] * y + G[:, :, 2:3]  # (K, 5, rows)
+    A = G[:, :, 0:1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = -B / A
+    lo = np.where(A > 0, bound, -np.inf).max(axis=1)
+    hi = np.where(A < 0, bound, np.inf).min(axis=1)
+    hi = np.where(((A == 0) & (B < 0)).any(axis=1), -np.inf, hi)  # x-independent condition fails
+    lo32, hi32 = float32_inwards(lo, hi)
+    for k, j in enumerate(i.tolist()):
+        forms.spans[j] = (lo32[k, :, None], hi32[k, :, None])
+
+
+def _row_spans(forms: _ViewForms, i: int, y0: int, y1: int, size: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """Per row y in [y0, y1], the x interval [xl, xr] where the ray hits the patch's rectangle in
     front of the camera: d > 0, 0 <= u*d <= Lu*d, 0 <= v*d <= Lv*d. Each condition is affine in the
     pixel, A x + B(y) >= 0, so per row it bounds x from one side (float64, rows only).
 
-    Computed once per layer and view for all ``height`` rows (the z-buffer and the occlusion test
-    ask for the same layer) and returned as float32 (rows x 1) bounds rounded inwards (xl up, xr
-    down to the nearest float32), so that a float32 x compares exactly as against the float64
-    bounds, at float32 speed."""
+    Computed once per layer and view for all image rows (the z-buffer computes those of all its
+    large layers in one batch; the occlusion test asks for the same ones again) and returned as
+    float32 (rows x 1) bounds rounded inwards (xl up, xr down to the nearest float32), so that a
+    float32 x compares exactly as against the float64 bounds, at float32 speed."""
     if i not in forms.spans:
-        Lu, Lv = size
-        D, UD, VD = forms.D[i], forms.UD[i], forms.VD[i]
-        G = np.stack([D, UD, Lu * D - UD, VD, Lv * D - VD])  # (5, 3): A, b, c
-        y = np.arange(height, dtype=np.float32).astype(np.float64).reshape(1, -1)
-        B = G[:, 1:2] * y + G[:, 2:3]  # (5, rows)
-        A = G[:, 0:1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bound = -B / A
-        lo = np.where(A > 0, bound, -np.inf).max(axis=0)
-        hi = np.where(A < 0, bound, np.inf).min(axis=0)
-        hi = np.where(((A == 0) & (B < 0)).any(axis=0), -np.inf, hi)  # x-independent condition fails
-        lo32, hi32 = float32_inwards(lo, hi)
-        forms.spans[i] = (lo32[:, None], hi32[:, None])
+        _compute_spans(forms, [i], np.array([size], np.float64))
     lo, hi = forms.spans[i]
     return lo[y0:y1 + 1], hi[y0:y1 + 1]
 
@@ -212,7 +219,7 @@ def _coverage(L: _Layer, forms: _ViewForms, i: int, x: np.ndarray, ys: np.ndarra
     Lu, Lv = s.size
     ud = vd = None
     if d.size >= SPAN_MIN_AREA:
-        lo, hi = _row_spans(forms, i, int(ys[0, 0]), int(ys[-1, 0]), s.size, forms.height)
+        lo, hi = _row_spans(forms, i, int(ys[0, 0]), int(ys[-1, 0]), s.size)
         cov = (x >= lo) & (x <= hi)
     else:
         ud, vd = _affine(forms.UD[i], x, ys), _affine(forms.VD[i], x, ys)
@@ -294,6 +301,9 @@ def _zbuffer(layers: list[_Layer], forms: _ViewForms, cam_x: float, rig: StereoR
     disp = np.zeros((H, W), np.float32)
     ids = np.full((H, W), -1, np.int32)
     boxes = [bb if ok else None for bb, ok in zip(_bboxes(layers, cam_x, rig), forms.ok)]
+    large = [i for i, bb in enumerate(boxes) if bb is not None and (bb[1] - bb[0] + 1) * (bb[3] - bb[2] + 1) >= SPAN_MIN_AREA]
+    if large:  # their coverage goes by row spans: all in one batch
+        _compute_spans(forms, large, np.array([layers[i].src.size for i in large], np.float64))
     # nearest first: far layers hidden behind drawn ones are then skipped after one comparison
     order = sorted((bb[4], i) for i, bb in enumerate(boxes) if bb is not None)
     for _, i in order:
@@ -401,8 +411,9 @@ def _sample_atlas(atlas: TextureAtlas, s: np.ndarray, t: np.ndarray, lod: np.nda
     (m + 1/2) / 2^l - 1/2."""
     half = np.float32(0.5)
     lod = np.clip(lod, np.float32(0.0), np.asarray(lmax).astype(np.float32))
-    l0 = lod.astype(np.intp)
-    frac = lod - l0
+    l0f = np.floor(lod)
+    frac = lod - l0f  # float32 (exact): the blend below stays in float32
+    l0 = l0f.astype(np.intp)
     l1 = np.minimum(l0 + 1, lmax)
     # mirrored repeat with period 2w: m -> w - 1/2 - |(m mod 2w) - (w - 1/2)|, plus the 1/2 of the
     # level mapping; np.mod on floats is ~20x slower than this floor form
@@ -420,7 +431,7 @@ def _sample_atlas(atlas: TextureAtlas, s: np.ndarray, t: np.ndarray, lod: np.nda
     sc1 = atlas.scales.take(l1)
     b = _remap_flat(atlas.image, ms * sc1 + atlas.x0m.take(k1), mt * sc1 + atlas.y0m.take(k1))
     out = []
-    for k, c in enumerate(ca):  # c + (b - c) * frac, with frac float64 (lod - an integer level)
+    for k, c in enumerate(ca):  # c + (b - c) * frac
         db = b[:, k].astype(np.float32)
         db -= c
         blend = db * frac
