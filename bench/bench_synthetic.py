@@ -47,16 +47,18 @@ def _render_range(args: tuple) -> int:
 
 
 def pool_rate(n: int, seed: int, cfg: dict, domain: str | None, processes: int) -> dict:
-    """Throughput of ``processes`` worker processes (one render thread each) on distinct scenes:
-    how SyntheticStereoDataset feeds training through DataLoader workers."""
+    """Steady-state throughput of ``processes`` worker processes (one render thread each) on
+    distinct scenes, as SyntheticStereoDataset feeds training through DataLoader workers: each
+    worker takes the next scene when it is done (chunks of one), so the rate is not set by the
+    slowest worker's last scenes of a short run."""
     import multiprocessing as mp
 
-    ctx = mp.get_context("fork")
+    ctx = mp.get_context("fork")  # the parent's texture bank and atlas (built by rate()) are inherited
     with ctx.Pool(processes) as pool:
-        pool.map(_render_range, [([seed + 20_000 + k], cfg, domain) for k in range(processes)])  # warm-up
-        chunks = [(list(range(seed + k, seed + n, processes)), cfg, domain) for k in range(processes)]
+        pool.map(_render_range, [([seed + 20_000 + k], cfg, domain) for k in range(processes)], chunksize=1)  # warm-up
+        jobs = [([s], cfg, domain) for s in range(seed, seed + n)]
         t0 = time.perf_counter()
-        done = sum(pool.map(_render_range, chunks))
+        done = sum(pool.imap_unordered(_render_range, jobs, chunksize=1))
         wall = time.perf_counter() - t0
     return {"pairs_per_s": done / wall, "wall_ms_per_pair": 1000 * wall / done}
 

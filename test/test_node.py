@@ -555,6 +555,8 @@ def test_executable_answers_over_dds(ros_context, trained, tmp_path):
         log.seek(0)
         assert got, f"no disparity from the disparity_node process; its log:\n{log.read()}"
         assert got[0].f == pytest.approx(s.rig.f) and got[0].image.width == s.left.shape[1]
+        log.seek(0)
+        assert "left-right fill" in log.read()  # the shipped default (fill_inconsistent: true) reached the engine
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=20) == 0
     finally:
