@@ -74,7 +74,7 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int) -> dict:
         from cot_stereo_ros.models import build_model
 
         torch.manual_seed(0)
-        model = build_model(cfg["backbone"])
+        model = build_model(cfg["backbone"], **cfg.get("options", {}))
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
                               occlusion="range" if cfg.get("occlusion") else "none",
                               fill_inconsistent=bool(cfg.get("fill")))
@@ -112,6 +112,10 @@ def _configs(args) -> list[tuple[str, dict]]:
                 for backend in args.backends:
                     out.append((size, {"kind": "model", "backbone": backbone, "backend": backend, **sc}))
                 if backbone == "fast":
+                    for opts in args.fast_options:  # architecture variants (random weights)
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
+                                           "options": json.loads(opts), **sc}))
+                if backbone == "fast":
                     out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True, **sc}))
                     out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
                                        "fill": True, **sc}))  # disparity_node's defaults
@@ -125,6 +129,8 @@ def _name(cfg: dict) -> str:
         return "OpenCV StereoBM (128 disp, block 15)"
     scale = f" @ scale {cfg['scale']:g}" if cfg.get("scale", 1.0) != 1.0 else ""
     extra = (" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
+    if cfg.get("options"):
+        extra += " " + json.dumps(cfg["options"], separators=(",", ":"))
     return f"{cfg['backbone']} / {cfg['backend']}{scale}{extra}"
 
 
@@ -135,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backends", nargs="+", default=["torch", "onnxruntime"])
     p.add_argument("--scales", nargs="+", type=float, default=[1.0],
                    help="network inference scales (StereoEngine scale; disparity still at full size)")
+    p.add_argument("--fast-options", nargs="*", default=[], metavar="JSON",
+                   help='also time fast-backbone variants built with these options, e.g. \'{"max_disp": 128}\'')
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")
     p.add_argument("--threads", type=int, default=2, help="threads for torch, onnxruntime and OpenCV")
     p.add_argument("--leastereo-full", action="store_true", help="also LEAStereo at 1242x375 (minutes, GBs of RAM)")
