@@ -115,7 +115,6 @@ def _configs(args) -> list[tuple[str, dict]]:
                     for opts in args.fast_options:  # architecture variants (random weights)
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                            "options": json.loads(opts), **sc}))
-                if backbone == "fast":
                     out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True, **sc}))
                     out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
                                        "fill": True, **sc}))  # disparity_node's defaults

@@ -180,7 +180,7 @@ def _compute_spans(forms: _ViewForms, idx: Sequence[int], sizes: np.ndarray) -> 
     Lu, Lv = sizes[:, 0:1], sizes[:, 1:2]
     D, UD, VD = forms.D[i], forms.UD[i], forms.VD[i]
     G = np.stack([D, UD, Lu * D - UD, VD, Lv * D - VD], axis=1)  # (K, 5, 3): A, b, c
-    y = np.arange(forms.height, dtype=np.float32).astype(np.float64).reshape(1, 1, -1)
+    y = np.arange(forms.height, dtype=np.float64).reshape(1, 1, -1)
     B = G[:, :, 1:2] * y + G[:, :, 2:3]  # (K, 5, rows)
     A = G[:, :, 0:1]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -212,8 +212,8 @@ SPAN_MIN_AREA = 4096  # pixels: larger blocks test coverage by row spans, smalle
 
 
 def _coverage(L: _Layer, forms: _ViewForms, i: int, x: np.ndarray, ys: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Pixels (x, ys broadcast; d their disparity) whose ray hits the patch in front of the
-    camera, 0 <= u <= Lu, 0 <= v <= Lv, and inside the shape mask for other shapes than ``rect``.
+    """Pixels (x, ys broadcast; ys a column of consecutive image rows; d their disparity) whose
+    ray hits the patch in front of the camera, 0 <= u <= Lu, 0 <= v <= Lv, and inside the shape mask for other shapes than ``rect``.
     The same conditions two ways: per row spans for large blocks, per pixel for small ones."""
     s = L.src
     Lu, Lv = s.size
