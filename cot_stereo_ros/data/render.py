@@ -213,8 +213,9 @@ SPAN_MIN_AREA = 4096  # pixels: larger blocks test coverage by row spans, smalle
 
 def _coverage(L: _Layer, forms: _ViewForms, i: int, x: np.ndarray, ys: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Pixels (x, ys broadcast; ys a column of consecutive image rows; d their disparity) whose
-    ray hits the patch in front of the camera, 0 <= u <= Lu, 0 <= v <= Lv, and inside the shape mask for other shapes than ``rect``.
-    The same conditions two ways: per row spans for large blocks, per pixel for small ones."""
+    ray hits the patch in front of the camera, 0 <= u <= Lu, 0 <= v <= Lv, and inside the shape
+    mask for other shapes than ``rect``. The same conditions two ways: per row spans for large
+    blocks, per pixel for small ones."""
     s = L.src
     Lu, Lv = s.size
     ud = vd = None
