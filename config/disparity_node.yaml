@@ -11,6 +11,7 @@ disparity_node:
     threads: 0                # CPU threads for inference; 0 = library default
     scale: 1.0                # inference scale in [0.1, 1]; disparity is returned at input resolution
     fill_inconsistent: true   # left-right check + background fill of failing pixels (costs the right-view pass)
+    lr_blend: 0.5             # fill_inconsistent: right view's weight where the views agree (0 = left alone)
     image_transport: raw      # raw (Image) | compressed (CompressedImage on <topic>/compressed)
     # --- synchronisation (names as stereo_image_proc's disparity node; runtime) ---
     approximate_sync: false   # false: identical stamps; true: within the tolerance below

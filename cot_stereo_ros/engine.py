@@ -6,7 +6,8 @@ run the network (PyTorch on CPU or CUDA with fp16 autocast, or ONNX Runtime), th
 pass batched with the left one when occlusion is wanted, resize back (disparity values times the
 width ratio), occlusion from :mod:`cot_stereo_ros.occlusion`. With ``fill_inconsistent`` the
 pixels that fail the left-right consistency check (mismatches and occlusions) take the smaller of
-their valid row neighbours (``metrics.kitti_fill``: background is extended into occluded bands).
+their valid row neighbours (``metrics.kitti_fill``: background is extended into occluded bands),
+and those that pass it average the two views' estimates (``lr_blend``, ``occlusion.fuse_left_right``).
 
 ONNX: :func:`export_onnx` writes a graph for one padded input size (H, W rounded up to the
 model's ``size_divisor``) with a dynamic batch axis; the engine pads the input (edge replicate,
@@ -32,11 +33,12 @@ import torch.nn.functional as F
 from .metrics import kitti_fill
 from .models import StereoModel, default_checkpoint_path, load_checkpoint
 from .models.registry import build_model
-from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion, lr_check_occlusion
+from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion, fuse_left_right
 
 BACKENDS = ("torch", "onnxruntime")
 OCCLUSION = (*OCCLUSION_METHODS, "none")
 ONNX_OPSET = 17
+LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/BENCHMARKS.md)
 
 
 @dataclasses.dataclass
@@ -208,12 +210,14 @@ class StereoEngine:
     width ratio and the maps resized back). ``occlusion``: "range" | "lrcheck" | "union" | "none".
     ``fill_inconsistent``: replace the disparity of pixels that fail the left-right check by their
     background row neighbour (needs the right-view pass on every call; see docs/BENCHMARKS.md).
+    ``lr_blend`` in [0, 1] (with ``fill_inconsistent``): where the check passes, the disparity is
+    ``(1 - lr_blend) d_L + lr_blend d_R(x - d_L)``; 0 keeps the left view's estimate.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
                  device: str = "cpu", threads: int | None = None, scale: float = 1.0,
                  occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
-                 fill_inconsistent: bool = False) -> None:
+                 fill_inconsistent: bool = False, lr_blend: float = LR_BLEND) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -224,8 +228,10 @@ class StereoEngine:
             raise ValueError(f"threads must be a non-negative integer or None, got {threads!r}")
         if not isinstance(fill_inconsistent, bool):
             raise ValueError(f"fill_inconsistent must be True or False, got {fill_inconsistent!r}")
+        if isinstance(lr_blend, bool) or not isinstance(lr_blend, (int, float)) or not 0.0 <= lr_blend <= 1.0:
+            raise ValueError(f"lr_blend must be a number in [0, 1], got {lr_blend!r}")
         self.backend, self.occlusion, self.scale = backend, occlusion, float(scale)
-        self.fill_inconsistent = fill_inconsistent
+        self.fill_inconsistent, self.lr_blend = fill_inconsistent, float(lr_blend)
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
         if backend == "onnxruntime" and self.device.type != "cpu":
@@ -274,7 +280,7 @@ class StereoEngine:
         threads = f", {self.threads} threads" if self.threads else ""
         amp = " fp16" if self.device.type == "cuda" else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
-        fill = "; left-right fill" if self.fill_inconsistent else ""
+        fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}")
@@ -316,8 +322,8 @@ class StereoEngine:
                 d_left = self._run(lt, rt).float().cpu()
         disp_np = d_left[:, 0].numpy().astype(np.float32, copy=False)
         if self.fill_inconsistent:
-            consistent = lr_check_occlusion(d_left, d_right)[:, 0].numpy() < 0.5
-            disp_np = np.stack([kitti_fill(d, ok) for d, ok in zip(disp_np, consistent)])
+            fused, consistent = fuse_left_right(d_left, d_right, self.lr_blend)
+            disp_np = np.stack([kitti_fill(d, ok) for d, ok in zip(fused[:, 0].numpy(), consistent[:, 0].numpy())])
         occ_np = occ[:, 0].numpy().astype(np.float32, copy=False) if occ is not None else None
         if (hs, ws) != (h, w):
             disp_np = _resize_batch(disp_np, w, h, cv2.INTER_LINEAR) * np.float32(w / ws)

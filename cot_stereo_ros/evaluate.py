@@ -66,11 +66,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fill-inconsistent", action="store_true",
                    help="fill pixels that fail the left-right check with their background neighbour, to score "
                         "what disparity_node publishes by default (off: the network alone)")
+    p.add_argument("--lr-blend", type=float, default=None,
+                   help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
+                        "(default: the engine's, as in disparity_node; 0 = the left view's alone)")
     return p
 
 
 def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
-                  fill_inconsistent: bool = False) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
+                  fill_inconsistent: bool = False,
+                  lr_blend: float | None = None) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
     try:
         from cot_stereo_ros.engine import StereoEngine
     except ImportError as exc:
@@ -85,7 +89,12 @@ def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
         path = Path(checkpoint)
         if not path.is_file():
             raise EvaluateError(f"--checkpoint {path}: no such file")
-    engine = StereoEngine(checkpoint=str(path), device=device, scale=scale, fill_inconsistent=fill_inconsistent)
+    blend = {} if lr_blend is None else {"lr_blend": lr_blend}
+    try:
+        engine = StereoEngine(checkpoint=str(path), device=device, scale=scale, fill_inconsistent=fill_inconsistent,
+                              **blend)
+    except ValueError as exc:
+        raise EvaluateError(str(exc)) from None
 
     def run(pair: StereoPair) -> tuple[np.ndarray, np.ndarray | None]:
         out = engine.infer(pair.left, pair.right)
@@ -162,9 +171,10 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: str | None = None,
              layout: str | None = None, max_pairs: int | None = None, panels: str | Path | None = None,
              device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print,
-             scale: float = 1.0, fill_inconsistent: bool = False) -> dict[str, Any]:
+             scale: float = 1.0, fill_inconsistent: bool = False, lr_blend: float | None = None) -> dict[str, Any]:
     """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}.
-    ``scale``, ``fill_inconsistent``: the network's inference options (see ``StereoEngine``)."""
+    ``scale``, ``fill_inconsistent``, ``lr_blend``: the network's inference options (see ``StereoEngine``;
+    None: its default)."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise EvaluateError(f"unknown method(s) {', '.join(unknown) or '(none given)'} (known: {', '.join(METHODS)})")
@@ -175,7 +185,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")
-    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent) if m == "model"
+    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend) if m == "model"
                    else _baseline_method(m, num_disp)) for m in methods}
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
     per_pair = []
@@ -207,7 +217,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
         raise EvaluateError(f"{dataset}: no pair with ground truth")
     log(f"{reader.layout}: {n} pair(s) from {dataset}")
     return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "scale": scale,
-            "fill_inconsistent": fill_inconsistent,
+            "fill_inconsistent": fill_inconsistent, "lr_blend": lr_blend,
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
 
@@ -229,7 +239,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     res = evaluate(args.dataset, methods, args.checkpoint, args.layout, args.max_pairs, args.panels, args.device,
                    args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale,
-                   fill_inconsistent=args.fill_inconsistent)
+                   fill_inconsistent=args.fill_inconsistent, lr_blend=args.lr_blend)
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:

@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fill-inconsistent", action=argparse.BooleanOptionalAction, default=True,
                    help="fill pixels that fail the left-right check with their background neighbour (default on, "
                         "as in disparity_node)")
+    p.add_argument("--lr-blend", type=float, default=None,
+                   help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
+                        "(default: as in disparity_node)")
     p.add_argument("--depth", action="store_true", help="also write <ns>/depth (REP-118, needs camera_info)")
     p.add_argument("--color", action="store_true", help="also write <ns>/disparity_image (colourised, rgb8)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -89,6 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     if out.exists():
         raise InferBagError(f"--out {out}: already exists (choose another output path)")
+    if args.lr_blend is not None and not 0.0 <= args.lr_blend <= 1.0:
+        raise InferBagError(f"--lr-blend must be in [0, 1], got {args.lr_blend}")
     if ros1 and out.suffix != ".bag":
         raise InferBagError(f"--out {out}: the input is ROS 1, so the output is a ROS 1 bag: name it *.bag")
     opts = ExtractOptions(left=args.left, right=args.right, left_info=args.left_info, right_info=args.right_info,
@@ -108,7 +113,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             checkpoint = Path(args.checkpoint)
             if not checkpoint.is_file():
                 raise InferBagError(f"--checkpoint {checkpoint}: no such file")
-        engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=args.fill_inconsistent)
+        blend = {} if args.lr_blend is None else {"lr_blend": args.lr_blend}
+        engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=args.fill_inconsistent,
+                              **blend)
         max_disp = float(getattr(engine, "max_disp", None) or getattr(getattr(engine, "model", None), "max_disp", 192.0))
         options = OutputOptions(disparity_range=max_disp, occlusion_format=args.occlusion_format,
                                 occlusion_threshold=args.occlusion_threshold)

@@ -61,20 +61,37 @@ def range_map_occlusion(d_right: torch.Tensor) -> torch.Tensor:
     return 1.0 - visibility
 
 
-@torch.no_grad()
-def lr_check_occlusion(d_left: torch.Tensor, d_right: torch.Tensor) -> torch.Tensor:
-    """Occluded (1) where (d_L - d_R(x - d_L))^2 > 0.01 (d_L^2 + d_R^2) + 0.5 or x - d_L < 0."""
+def _right_at_left(d_left: torch.Tensor, d_right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(d_L, d_R sampled at x - d_L(x), inconsistent mask) as float tensors, inputs checked."""
     _check("d_left", d_left)
     _check("d_right", d_right)
     if d_left.shape != d_right.shape:
         raise ValueError(f"d_left and d_right differ in shape: {tuple(d_left.shape)} vs {tuple(d_right.shape)}")
     dl, dr = d_left.detach().float(), d_right.detach().float()
     w = dl.shape[-1]
-    dr_at = warp_right_to_left(dr, dl)  # d_R sampled at x - d_L(x)
+    dr_at = warp_right_to_left(dr, dl)
     xs = torch.arange(w, device=dl.device, dtype=dl.dtype).view(1, 1, 1, w)
     bad = (dl - dr_at) ** 2 > 0.01 * (dl ** 2 + dr_at ** 2) + 0.5
-    out_of_view = xs - dl < 0
-    return (bad | out_of_view).float()
+    return dl, dr_at, bad | (xs - dl < 0)
+
+
+@torch.no_grad()
+def lr_check_occlusion(d_left: torch.Tensor, d_right: torch.Tensor) -> torch.Tensor:
+    """Occluded (1) where (d_L - d_R(x - d_L))^2 > 0.01 (d_L^2 + d_R^2) + 0.5 or x - d_L < 0."""
+    return _right_at_left(d_left, d_right)[2].float()
+
+
+@torch.no_grad()
+def fuse_left_right(d_left: torch.Tensor, d_right: torch.Tensor,
+                    right_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(fused disparity, consistent mask), Bx1xHxW: where the left-right check passes, the two
+    views' estimates of the same surface point are averaged, ``(1 - w) d_L + w d_R(x - d_L)``
+    (a free two-view ensemble); elsewhere d_L is kept for the caller to fill."""
+    if not 0.0 <= float(right_weight) <= 1.0:
+        raise ValueError(f"right_weight must be in [0, 1], got {right_weight!r}")
+    dl, dr_at, bad = _right_at_left(d_left, d_right)
+    fused = torch.where(bad, dl, torch.lerp(dl, dr_at, float(right_weight)))
+    return fused, ~bad
 
 
 def estimate_occlusion(d_left: torch.Tensor, d_right: torch.Tensor, method: str = "range") -> torch.Tensor:

@@ -101,6 +101,25 @@ def test_fill_inconsistent_replaces_what_the_right_view_does_not_confirm(occlusi
         StereoEngine(_Const(), fill_inconsistent="yes")
 
 
+class _RightHigher(_Const):
+    """4 px in the left view's pass (first half of the batch), 4.4 px in the right view's."""
+
+    def predict(self, left, right, all_stages=False):
+        d = torch.full_like(left[:, :1], 4.0)
+        d[d.shape[0] // 2:] = 4.4
+        return [d] if all_stages else d
+
+
+def test_fill_inconsistent_blends_the_two_views_where_they_agree():
+    pair = _pair(20, 40)
+    assert np.allclose(StereoEngine(_RightHigher(), fill_inconsistent=True, lr_blend=0.25).infer(*pair).disparity, 4.1)
+    assert np.allclose(StereoEngine(_RightHigher(), fill_inconsistent=True, lr_blend=0.0).infer(*pair).disparity, 4.0)
+    assert np.allclose(StereoEngine(_RightHigher()).infer(*pair).disparity, 4.0)  # no fill: the left view alone
+    for bad in (-0.1, 1.5, "0.5", True):
+        with pytest.raises(ValueError, match="lr_blend"):
+            StereoEngine(_Const(), fill_inconsistent=True, lr_blend=bad)
+
+
 def test_scale_resizes_and_scales_disparity_values():
     engine = StereoEngine(_Const(), scale=0.5, occlusion="none")
     out = engine.infer(*_pair(40, 80))

@@ -556,7 +556,10 @@ def test_executable_answers_over_dds(ros_context, trained, tmp_path):
         assert got, f"no disparity from the disparity_node process; its log:\n{log.read()}"
         assert got[0].f == pytest.approx(s.rig.f) and got[0].image.width == s.left.shape[1]
         log.seek(0)
-        assert "left-right fill" in log.read()  # the shipped default (fill_inconsistent: true) reached the engine
+        from cot_stereo_ros.engine import LR_BLEND
+
+        # the shipped defaults (fill_inconsistent: true, lr_blend = the engine's validated value) reached the engine
+        assert f"left-right fill (blend {LR_BLEND:g})" in log.read()
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=20) == 0
     finally:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cot_stereo_ros.occlusion import (estimate_occlusion, left_right_disparities, lr_check_occlusion,
+from cot_stereo_ros.occlusion import (estimate_occlusion, fuse_left_right, left_right_disparities, lr_check_occlusion,
                                       range_map_occlusion)
 
 
@@ -118,3 +118,19 @@ def test_union_is_the_larger_of_the_two_maps():
     u = estimate_occlusion(d_left, d_right, "union")
     assert torch.equal(u, torch.maximum(range_map_occlusion(d_right), lr_check_occlusion(d_left, d_right)))
     assert (u > range_map_occlusion(d_right)).any() and (u > lr_check_occlusion(d_left, d_right)).any()
+
+
+def test_fuse_left_right_blends_where_the_views_agree_and_marks_the_rest():
+    d_left = torch.full((1, 1, 6, 30), 4.0)
+    d_right = torch.full((1, 1, 6, 30), 4.4)  # within the check's tolerance of d_left
+    d_left[..., 10:14] = 12.0  # a patch the right view does not confirm
+    fused, consistent = fuse_left_right(d_left, d_right, 0.25)
+    ok = consistent[0, 0]
+    assert not ok[:, 10:14].any() and not ok[:, :4].any()  # the patch and the out-of-view border
+    assert ok[:, 14:].all()
+    assert torch.allclose(fused[0, 0][ok], torch.tensor(4.1))  # 0.75 * 4 + 0.25 * 4.4
+    assert torch.equal(fused[0, 0][~ok], d_left[0, 0][~ok])  # left alone, for the caller to fill
+    assert torch.equal(fuse_left_right(d_left, d_right, 0.0)[0], d_left)
+    assert torch.equal(consistent.float(), 1.0 - lr_check_occlusion(d_left, d_right))  # one check
+    with pytest.raises(ValueError, match="right_weight"):
+        fuse_left_right(d_left, d_right, 1.5)

@@ -80,6 +80,8 @@ PARAMS: dict[str, _Spec] = {
     "fill_inconsistent": _Spec("replace the disparity of pixels that fail the left-right consistency check "
                                "(occluded bands, mismatches) by their background row neighbour; runs the "
                                "right-view pass on every frame", True),
+    "lr_blend": _Spec("with fill_inconsistent: weight of the right view's estimate where the two views agree "
+                      "(0 = the left view's alone)", True, range=(0.0, 1.0)),
     "image_transport": _Spec("raw: sensor_msgs/Image on left|right/image_rect; compressed: "
                              "sensor_msgs/CompressedImage on <image topic>/compressed", True, ("raw", "compressed")),
     "approximate_sync": _Spec("false: left/right stamps must be identical; true: within the tolerance"),
@@ -300,7 +302,8 @@ class DisparityNode(Node):
         try:
             return StereoEngine(checkpoint=p("checkpoint") or None, backend=p("backend"), device=p("device"),
                                 threads=p("threads") or None, scale=p("scale"), occlusion=p("occlusion.method"),
-                                onnx_path=p("onnx_path") or None, fill_inconsistent=p("fill_inconsistent"))
+                                onnx_path=p("onnx_path") or None, fill_inconsistent=p("fill_inconsistent"),
+                                lr_blend=p("lr_blend"))
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None

@@ -18,7 +18,7 @@ Publishes   disparity (stereo_msgs/DisparityImage), occlusion, depth (REP-118), 
             disparity_image (optional), /diagnostics
 
 Parameters (defaults in config/disparity_node.yaml): checkpoint, backend (torch|onnxruntime),
-device (cpu|cuda), threads, scale, image_transport, approximate_sync,
+device (cpu|cuda), threads, scale, fill_inconsistent, lr_blend, image_transport, approximate_sync,
 approximate_sync_tolerance_seconds, queue_size, lazy, outputs.*, occlusion.*, point_cloud.rgb,
 diagnostics_period, warn_throttle_seconds; qos_overrides.<topic>.<publisher|subscription>.*
 
