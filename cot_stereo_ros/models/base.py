@@ -15,14 +15,17 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def _pair_padded(left: torch.Tensor, right: torch.Tensor, hp: int, wp: int) -> torch.Tensor:
+def _pair_padded(left: torch.Tensor, right: torch.Tensor, hp: int, wp: int,
+                 memory_format: torch.memory_format = torch.contiguous_format) -> torch.Tensor:
     """[left; right] (2BxCxhpxwp), edge-replicated at the bottom/right only (pixel coordinates,
-    hence disparities, unchanged). Eager mode writes both into one buffer: one full-res pass."""
+    hence disparities, unchanged). Eager mode writes both into one buffer (in ``memory_format``):
+    one full-res pass."""
     b, c, h, w = left.shape
     if torch.jit.is_tracing() or (hp, wp) == (h, w):
         x = torch.cat((left, right), 0)
-        return F.pad(x, (0, wp - w, 0, hp - h), mode="replicate") if (hp, wp) != (h, w) else x
-    x = left.new_empty((2 * b, c, hp, wp))
+        x = F.pad(x, (0, wp - w, 0, hp - h), mode="replicate") if (hp, wp) != (h, w) else x
+        return x if torch.jit.is_tracing() else x.contiguous(memory_format=memory_format)
+    x = torch.empty((2 * b, c, hp, wp), dtype=left.dtype, device=left.device, memory_format=memory_format)
     x[:b, :, :h, :w] = left
     x[b:, :, :h, :w] = right
     x[:, :, h:, :w] = x[:, :, h - 1:h, :w]
@@ -41,6 +44,7 @@ class StereoModel(nn.Module):
     name: str = ""
     size_divisor: int = 1
     normalises_inside: bool = False  # True: predict_pair applies mean/std itself (e.g. folded into a conv)
+    input_memory_format: torch.memory_format = torch.contiguous_format  # layout of the padded input batch
 
     def __init__(self, config: dict[str, Any], max_disp: int,
                  mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
@@ -94,7 +98,7 @@ class StereoModel(nn.Module):
         self.check_pair(left, right)
         b, _, h, w = left.shape
         hp, wp = self.padded_size(h, w)
-        x = _pair_padded(left, right, hp, wp)
+        x = _pair_padded(left, right, hp, wp, self.input_memory_format)
         if not self.normalises_inside:
             inv_std = 1.0 / self.std.to(x.dtype)
             x = torch.addcmul(-self.mean.to(x.dtype) * inv_std, x, inv_std)  # (x - mean) / std, one pass

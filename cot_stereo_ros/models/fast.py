@@ -79,6 +79,7 @@ def _pointwise(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
 class FastStereo(StereoModel):
     size_divisor = 16
     normalises_inside = True  # the patchify conv applies mean/std (one full-res pass saved)
+    input_memory_format = torch.channels_last  # NHWC from the input on: the stem needs no layout copy
 
     def __init__(self, max_disp: int = 192, channels: Sequence[int] = (32, 32), groups: int = 8,
                  agg_channels: Sequence[int] = (16, 16), match_channels: int = 16,
