@@ -6,6 +6,8 @@
   pixel x' to x' + d_R(x') with linear weights; visibility = clamp(sum, 0, 1); O = 1 - visibility.
 * :func:`lr_check_occlusion`: left-right consistency check (occluded where the two disparities
   disagree, or where the match falls outside the right image).
+* :func:`fuse_left_right`: the disparity the engine's fill starts from: where the check passes,
+  a weighted average of the two views' estimates; elsewhere the left one, marked for filling.
 * ``union``: occluded where either says so (the larger of the two maps): higher recall for
   training masks, where dropping a visible pixel costs little and keeping an occluded one
   teaches a wrong match.
