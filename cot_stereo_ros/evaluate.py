@@ -101,7 +101,14 @@ def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
         occ = getattr(out, "occlusion", None)
         return np.asarray(out.disparity, np.float32), (None if occ is None else np.asarray(occ, np.float32))
 
+    run.engine = engine  # type: ignore[attr-defined]  # what the results record of its settings
     return run
+
+
+def _effective_blend(runners: dict[str, Any]) -> float | None:
+    """The two-view blend the network's engine ran with (None: no fill, or no network)."""
+    engine = getattr(runners.get("model"), "engine", None)
+    return engine.lr_blend if engine is not None and engine.fill_inconsistent else None
 
 
 def _baseline_method(name: str, num_disp: int) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
@@ -217,7 +224,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
         raise EvaluateError(f"{dataset}: no pair with ground truth")
     log(f"{reader.layout}: {n} pair(s) from {dataset}")
     return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "scale": scale,
-            "fill_inconsistent": fill_inconsistent, "lr_blend": lr_blend,
+            "fill_inconsistent": fill_inconsistent, "lr_blend": _effective_blend(runners),
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
 

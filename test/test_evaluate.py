@@ -108,3 +108,19 @@ def test_scale_runs_the_network_smaller_and_scores_at_full_size(folder, tmp_path
     assert half["methods"]["model"]["epe_all"] != full["methods"]["model"]["epe_all"]
     with pytest.raises(ValueError, match="--scale must be in"):
         evaluate(folder, ["model"], checkpoint=ckpt, scale=1.5, log=lambda s: None)
+
+
+def test_fill_and_blend_are_recorded_and_a_bad_blend_is_one_clear_error(folder, tmp_path):
+    from cot_stereo_ros.engine import LR_BLEND
+    from cot_stereo_ros.models import build_model
+    from cot_stereo_ros.models.checkpoint import save_checkpoint
+
+    ckpt = str(save_checkpoint(tmp_path / "tiny.pt", build_model("fast", max_disp=32)))
+    plain = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None)
+    filled = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, fill_inconsistent=True)
+    left_only = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None,
+                         fill_inconsistent=True, lr_blend=0.0)
+    assert plain["lr_blend"] is None and filled["lr_blend"] == LR_BLEND and left_only["lr_blend"] == 0.0
+    assert filled["methods"]["model"]["epe_all"] != left_only["methods"]["model"]["epe_all"]
+    with pytest.raises(ValueError, match="lr_blend must be"):
+        evaluate(folder, ["model"], checkpoint=ckpt, fill_inconsistent=True, lr_blend=1.5, log=lambda s: None)
