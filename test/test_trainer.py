@@ -131,10 +131,11 @@ class _InterruptAt(torch.utils.data.Dataset):
 def test_ctrl_c_saves_and_exits_cleanly_then_resumes(tmp_path):
     ds = _InterruptAt(LayeredPairs(16), at=4 * 2 + 1)  # during the fetch of step 3's batch
     cfg = tiny_cfg("schedule.steps=8")
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN under nohup / a background job
     result = trainer.train(cfg, ds, out_dir=tmp_path)
     assert result.interrupted and result.step == 3
     assert trainer.load_state(tmp_path / "state.pt")["step"] == 3 and result.checkpoint.is_file()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) is before  # handler restored
     again = trainer.train(cfg, LayeredPairs(16), out_dir=tmp_path, resume=True)
     assert again.step == 8 and not again.interrupted
 
