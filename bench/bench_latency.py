@@ -4,7 +4,10 @@ Each configuration runs in a fresh subprocess (so its peak RSS, ``ru_maxrss``, i
 times ``StereoEngine.infer`` (uint8 RGB numpy in, float32 disparity out, all conversions
 included) on a synthetic street scene. The machine is shared and noisy, so every configuration
 times OpenCV StereoSGBM (3-way, 128 disparities, block 5: stereo_image_proc's matcher) on the
-same pair, interleaved run by run in the same process, and reports its own ratio to that SGBM.
+same pair in the same process, in alternating blocks (``--block`` runs of one, then of the
+other: each runs with its own caches and thread pool warm, as in a node, while slow drifts of the
+host hit both), and reports its own ratio to that SGBM. OpenMP's wait policy is left unset by
+default (what a user gets); ``--omp-wait-policy PASSIVE`` is the setting for an overloaded host.
 Weights are random (speed does not depend on them).
 
 Usage:
@@ -56,8 +59,8 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
-def worker(cfg: dict, pair_path: str, runs: int, threads: int) -> dict:
-    """Runs in the subprocess: time one configuration, interleaved with SGBM."""
+def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -> dict:
+    """Runs in the subprocess: time one configuration, alternating blocks of ``block`` runs with SGBM."""
     import cv2
 
     cv2.setNumThreads(threads)
@@ -76,6 +79,7 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int) -> dict:
         torch.manual_seed(0)
         model = build_model(cfg["backbone"], **cfg.get("options", {}))
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
+                              precision=cfg.get("precision", "auto"),
                               occlusion="range" if cfg.get("occlusion") else "none",
                               fill_inconsistent=bool(cfg.get("fill")))
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
@@ -86,18 +90,20 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int) -> dict:
     warm_s = time.perf_counter() - t0
     sgbm(left, right)
     wall, cpu, ref = [], [], []
-    for _ in range(runs):
-        c0, t0 = time.process_time(), time.perf_counter()
-        fn(left, right)
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-        t0 = time.perf_counter()
-        sgbm(left, right)
-        ref.append(time.perf_counter() - t0)
+    while len(wall) < runs:  # alternate blocks of `block` runs of the method and of SGBM
+        for _ in range(min(block, runs - len(wall))):
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn(left, right)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        for _ in range(min(block, runs - len(ref))):
+            t0 = time.perf_counter()
+            sgbm(left, right)
+            ref.append(time.perf_counter() - t0)
     med, ref_med = statistics.median(wall), statistics.median(ref)
     return {"label": label, "median_ms": 1000 * med, "cpu_ms": 1000 * statistics.median(cpu),
             "sgbm_ms": 1000 * ref_med, "ratio": med / ref_med, "warmup_s": warm_s,
-            "peak_rss_mb": _rss_mb(), "base_rss_mb": base_rss, "runs": runs}
+            "peak_rss_mb": _rss_mb(), "base_rss_mb": base_rss, "runs": runs, "block": block}
 
 
 def _configs(args) -> list[tuple[str, dict]]:
@@ -110,14 +116,19 @@ def _configs(args) -> list[tuple[str, dict]]:
             for scale in args.scales:
                 sc = {} if scale == 1.0 else {"scale": scale}
                 for backend in args.backends:
-                    out.append((size, {"kind": "model", "backbone": backbone, "backend": backend, **sc}))
+                    for prec in (args.precisions if backend == "torch" else ["auto"]):
+                        pc = {} if prec == "auto" else {"precision": prec}
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": backend, **sc, **pc}))
                 if backbone == "fast":
                     for opts in args.fast_options:  # architecture variants (random weights)
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                            "options": json.loads(opts), **sc}))
-                    out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True, **sc}))
-                    out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
-                                       "fill": True, **sc}))  # disparity_node's defaults
+                    for prec in args.precisions:
+                        pc = {} if prec == "auto" else {"precision": prec}
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
+                                           **sc, **pc}))
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
+                                           "fill": True, **sc, **pc}))  # disparity_node's defaults
     return out
 
 
@@ -127,6 +138,7 @@ def _name(cfg: dict) -> str:
     if cfg["kind"] == "bm":
         return "OpenCV StereoBM (128 disp, block 15)"
     scale = f" @ scale {cfg['scale']:g}" if cfg.get("scale", 1.0) != 1.0 else ""
+    scale += f" {cfg['precision']}" if cfg.get("precision") else ""
     extra = (" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
     if cfg.get("options"):
         extra += " " + json.dumps(cfg["options"], separators=(",", ":"))
@@ -140,20 +152,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backends", nargs="+", default=["torch", "onnxruntime"])
     p.add_argument("--scales", nargs="+", type=float, default=[1.0],
                    help="network inference scales (StereoEngine scale; disparity still at full size)")
+    p.add_argument("--precisions", nargs="+", default=["auto"], choices=["auto", "fp32", "bf16"],
+                   help="StereoEngine precision of the torch rows (bf16: CPUs with AVX512-BF16/AMX)")
     p.add_argument("--fast-options", nargs="*", default=[], metavar="JSON",
                    help='also time fast-backbone variants built with these options, e.g. \'{"max_disp": 128}\'')
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")
+    p.add_argument("--block", type=int, default=3,
+                   help="alternate blocks of this many runs of each method and of SGBM (1: interleave run by "
+                        "run, which lets each disturb the other's caches and thread pool)")
     p.add_argument("--threads", type=int, default=2, help="threads for torch, onnxruntime and OpenCV")
     p.add_argument("--leastereo-full", action="store_true", help="also LEAStereo at 1242x375 (minutes, GBs of RAM)")
-    p.add_argument("--omp-wait-policy", default="PASSIVE", choices=["PASSIVE", "ACTIVE"],
-                   help="OpenMP idle threads sleep (PASSIVE) or spin (ACTIVE); spinning is faster on an "
-                        "idle machine and 5-10x slower on a shared, overloaded one")
+    p.add_argument("--omp-wait-policy", default="default", choices=["PASSIVE", "ACTIVE", "default"],
+                   help="OpenMP idle threads sleep (PASSIVE), spin (ACTIVE) or spin briefly then sleep "
+                        "(default: the variable unset, what a user gets); spinning is faster on an idle "
+                        "machine and 5-10x slower on a shared, overloaded one")
     p.add_argument("--json", help="also write the raw results here")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     p.add_argument("--pair", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
-        print(json.dumps(worker(json.loads(args.worker), args.pair, args.runs, args.threads)))
+        print(json.dumps(worker(json.loads(args.worker), args.pair, args.runs, args.threads, args.block)))
         return 0
 
     from cot_stereo_ros.data.synthetic import render_pair
@@ -168,8 +186,10 @@ def main(argv: list[str] | None = None) -> int:
             np.savez(pairs[size], left=s.left, right=s.right)
         for size, cfg in _configs(args):
             cmd = [sys.executable, __file__, "--worker", json.dumps(cfg), "--pair", pairs[size],
-                   "--runs", str(args.runs), "--threads", str(args.threads)]
+                   "--runs", str(args.runs), "--threads", str(args.threads), "--block", str(args.block)]
             env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), OMP_WAIT_POLICY=args.omp_wait_policy)
+            if args.omp_wait_policy == "default":
+                env.pop("OMP_WAIT_POLICY")
             res = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if res.returncode != 0:
                 err = (res.stderr.strip().splitlines() or ["?"])[-1]
@@ -184,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     print(f"\nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; threads {args.threads}; "
-          f"OMP_WAIT_POLICY={args.omp_wait_policy}; median of {args.runs} runs after one warm-up; random weights.\n")
+          f"OMP_WAIT_POLICY={'unset' if args.omp_wait_policy == 'default' else args.omp_wait_policy}; median of {args.runs} runs after one warm-up, in blocks of {args.block} alternating with SGBM; random weights.\n")
     print("| size | method | median ms | CPU ms | SGBM ms (same run) | ratio to SGBM | peak RSS MB | load avg |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:

@@ -2,7 +2,7 @@
 
 numpy in (HxWx3 or NxHxWx3 uint8 RGB, left and right), numpy out (float32 disparity and
 occlusion at input resolution). Steps: validate, to [0, 1] float, optionally resize by ``scale``,
-run the network (PyTorch on CPU or CUDA with fp16 autocast, or ONNX Runtime), the right-view
+run the network (PyTorch on CPU or CUDA, with fp16/bf16 autocast by ``precision``, or ONNX Runtime), the right-view
 pass batched with the left one when occlusion is wanted, resize back (disparity values times the
 width ratio), occlusion from :mod:`cot_stereo_ros.occlusion`. With ``fill_inconsistent`` the
 pixels that fail the left-right consistency check (mismatches and occlusions) take the smaller of
@@ -38,6 +38,7 @@ from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion, fuse_le
 BACKENDS = ("torch", "onnxruntime")
 OCCLUSION = (*OCCLUSION_METHODS, "none")
 ONNX_OPSET = 17
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/BENCHMARKS.md)
 
 
@@ -82,6 +83,24 @@ def _resolve_device(device: str) -> torch.device:
     if dev.type not in ("cpu", "cuda"):
         raise ValueError(f"unsupported device {device!r} (use cpu, cuda, cuda:N or auto)")
     return dev
+
+
+_AUTOCAST = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def _resolve_precision(precision: str, backend: str, device: torch.device) -> str:
+    """What ``precision`` means on ``device`` ("fp32", "bf16" or "fp16"), or ValueError."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r} (known: {', '.join(PRECISIONS)})")
+    if precision == "auto":
+        return "fp16" if device.type == "cuda" else "fp32"
+    if precision != "fp32" and backend != "torch":
+        raise ValueError(f"precision {precision} needs backend='torch' (the ONNX graph is float32)")
+    if precision == "fp16" and device.type != "cuda":
+        raise ValueError("precision fp16 needs a CUDA device; on the CPU use bf16")
+    if precision == "bf16" and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        raise ValueError("precision bf16: this CPU has no bfloat16 support (AVX512-BF16/AMX); use fp32")
+    return precision
 
 
 def _as_model(checkpoint_or_model: str | os.PathLike | StereoModel | None) -> tuple[StereoModel, dict]:
@@ -201,7 +220,11 @@ class StereoEngine:
     ``checkpoint``: a checkpoint path, a :class:`StereoModel`, None for the shipped default
     weights, or (backend onnxruntime) a ``.onnx`` file written by :func:`export_onnx`. A model
     object is used as is: the engine moves it to ``device`` and puts it in eval mode. ``backend``: "torch" | "onnxruntime" (``onnx_path`` optional, see module doc).
-    ``device``: "cpu" | "cuda" | "cuda:N" | "auto" (torch backend; CUDA runs under fp16 autocast).
+    ``device``: "cpu" | "cuda" | "cuda:N" | "auto" (torch backend).
+    ``precision`` (torch backend): "auto" (fp16 autocast on CUDA, float32 on the CPU), "fp32",
+    "bf16" (autocast: convolutions in bfloat16; on CPUs with native bf16 (AVX512-BF16/AMX) ~1.2x
+    faster at the same accuracy, docs/BENCHMARKS.md) or "fp16" (CUDA only). The disparity
+    arithmetic (soft-argmin, warps, upsampling) stays float32 in every mode.
     ``threads``: CPU threads (torch: ``torch.set_num_threads``, process-wide; ORT: intra-op).
     On a shared, overloaded CPU set ``OMP_WAIT_POLICY=PASSIVE`` before starting Python: idle
     worker threads then sleep instead of spinning (measured 5-10x faster there; see
@@ -217,7 +240,7 @@ class StereoEngine:
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
                  device: str = "cpu", threads: int | None = None, scale: float = 1.0,
                  occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
-                 fill_inconsistent: bool = False, lr_blend: float = LR_BLEND) -> None:
+                 fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto") -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -234,6 +257,8 @@ class StereoEngine:
         self.fill_inconsistent, self.lr_blend = fill_inconsistent, float(lr_blend)
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
+        self.precision = _resolve_precision(precision, backend, self.device)  # "fp32" | "bf16" | "fp16"
+        self.autocast_dtype = _AUTOCAST[self.precision]
         if backend == "onnxruntime" and self.device.type != "cpu":
             raise ValueError("the onnxruntime backend runs on the CPU here; use backend='torch' for CUDA")
         if self.threads and backend == "torch":
@@ -278,7 +303,7 @@ class StereoEngine:
         prov = self.meta.get("provenance") or {}
         steps = f", {prov['steps']} steps" if "steps" in prov else ""
         threads = f", {self.threads} threads" if self.threads else ""
-        amp = " fp16" if self.device.type == "cuda" else ""
+        amp = f" {self.precision}" if self.autocast_dtype is not None else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
@@ -290,8 +315,8 @@ class StereoEngine:
         if self._onnx is not None:
             return self._onnx(left, right, self._info["size_divisor"])
         left, right = left.to(self.device), right.to(self.device)
-        if self.device.type == "cuda":
-            with torch.autocast("cuda", dtype=torch.float16):
+        if self.autocast_dtype is not None:
+            with torch.autocast(self.device.type, dtype=self.autocast_dtype):
                 return self.model(left, right).float()
         return self.model(left, right)
 

@@ -63,6 +63,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--num-disp", type=int, default=128, help="disparity range of the baselines (default 128)")
     p.add_argument("--scale", type=float, default=1.0,
                    help="run the network on images resized by this factor in (0, 1] (disparity scored at full size)")
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
+                   help="the network's arithmetic (StereoEngine precision; bf16 needs AVX512-BF16/AMX or CUDA)")
     p.add_argument("--fill-inconsistent", action="store_true",
                    help="fill pixels that fail the left-right check with their background neighbour, to score "
                         "what disparity_node publishes by default (off: the network alone)")
@@ -74,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
                   fill_inconsistent: bool = False,
-                  lr_blend: float | None = None) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
+                  lr_blend: float | None = None, precision: str = "auto") -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
     try:
         from cot_stereo_ros.engine import StereoEngine
     except ImportError as exc:
@@ -92,7 +94,7 @@ def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
     blend = {} if lr_blend is None else {"lr_blend": lr_blend}
     try:
         engine = StereoEngine(checkpoint=str(path), device=device, scale=scale, fill_inconsistent=fill_inconsistent,
-                              **blend)
+                              precision=precision, **blend)
     except ValueError as exc:
         raise EvaluateError(str(exc)) from None
 
@@ -178,9 +180,10 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: str | None = None,
              layout: str | None = None, max_pairs: int | None = None, panels: str | Path | None = None,
              device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print,
-             scale: float = 1.0, fill_inconsistent: bool = False, lr_blend: float | None = None) -> dict[str, Any]:
+             scale: float = 1.0, fill_inconsistent: bool = False, lr_blend: float | None = None,
+             precision: str = "auto") -> dict[str, Any]:
     """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}.
-    ``scale``, ``fill_inconsistent``, ``lr_blend``: the network's inference options (see ``StereoEngine``;
+    ``scale``, ``fill_inconsistent``, ``lr_blend``, ``precision``: the network's inference options (see ``StereoEngine``;
     None: its default)."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
@@ -192,7 +195,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")
-    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend) if m == "model"
+    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend, precision) if m == "model"
                    else _baseline_method(m, num_disp)) for m in methods}
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
     per_pair = []
@@ -225,6 +228,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     log(f"{reader.layout}: {n} pair(s) from {dataset}")
     return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "scale": scale,
             "fill_inconsistent": fill_inconsistent, "lr_blend": _effective_blend(runners),
+            "precision": getattr(getattr(runners.get("model"), "engine", None), "precision", None),
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
 
@@ -246,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     res = evaluate(args.dataset, methods, args.checkpoint, args.layout, args.max_pairs, args.panels, args.device,
                    args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale,
-                   fill_inconsistent=args.fill_inconsistent, lr_blend=args.lr_blend)
+                   fill_inconsistent=args.fill_inconsistent, lr_blend=args.lr_blend, precision=args.precision)
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:

@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output bag (a .bag file for ROS 1 input, a folder for ROS 2); must not exist")
     p.add_argument("--checkpoint", default=None, help="network weights (default: the shipped weights)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
+                   help="the network's arithmetic (bf16 needs AVX512-BF16/AMX or CUDA; see README)")
     p.add_argument("--format", choices=("mcap", "sqlite3"), default="mcap", help="output storage for ROS 2 input")
     p.add_argument("--ns", default=None, help="namespace of the added topics (default: that of the left camera, e.g. /stereo)")
     p.add_argument("--left", default=None, help="left image topic (default: discovered)")
@@ -115,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise InferBagError(f"--checkpoint {checkpoint}: no such file")
         blend = {} if args.lr_blend is None else {"lr_blend": args.lr_blend}
         engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=args.fill_inconsistent,
-                              **blend)
+                              precision=args.precision, **blend)
         max_disp = float(getattr(engine, "max_disp", None) or getattr(getattr(engine, "model", None), "max_disp", 192.0))
         options = OutputOptions(disparity_range=max_disp, occlusion_format=args.occlusion_format,
                                 occlusion_threshold=args.occlusion_threshold)

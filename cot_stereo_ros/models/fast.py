@@ -52,7 +52,7 @@ import torch.nn.functional as F
 
 from ..warp import warp_right_to_left
 from .base import IMAGENET_MEAN, IMAGENET_STD, StereoModel
-from .layers import ResBlock, conv_act, groupwise_correlation, soft_argmin
+from .layers import ResBlock, conv_act, exact, groupwise_correlation, soft_argmin
 from .registry import register
 
 
@@ -192,24 +192,29 @@ class FastStereo(StereoModel):
         a0 = self.act(a0)
         a16 = _pointwise(self.agg_out16, self.agg1(a0))
         agg = _pointwise(self.agg_out, a0) + F.interpolate(a16, size=(h8, w8), mode="bilinear", align_corners=False)
-        logits = (vol.mean(1, keepdim=True) * self.temp8 + agg).reshape(b, nl, h8, w8)
+        # Under autocast (engine precision bf16/fp16) the convolutions run in low precision; the
+        # disparity estimates, the local correlation and the upsampling stay float32 (.float()
+        # is a no-op in float32).
+        logits = (vol.mean(1, keepdim=True).float() * self.temp8 + agg.float()).reshape(b, nl, h8, w8)
         if self.context:
             d8, conf = soft_argmin(logits, confidence=True)
-            c = self.act(self.ctx_in(torch.cat((x8[:b], d8 / nl, conf), 1)))
-            d8 = d8 + self.ctx_out(self.ctx_blocks(c))
+            c = self.act(self.ctx_in(torch.cat((x8[:b].float(), d8 / nl, conf), 1)))
+            d8 = d8 + self.ctx_out(self.ctx_blocks(c)).float()
         else:
             d8 = soft_argmin(logits)  # in 1/8 px
         # 1/4: local matching around the upsampled estimate + learned residual
         d4 = F.interpolate(d8, scale_factor=2, mode="bilinear", align_corners=False) * 2
-        m4 = _unit(_pointwise(self.match4, x4))
-        lc = self._local_corr(m4[:b], m4[b:], d4)
+        m4 = _unit(_pointwise(self.match4, x4).float())
+        with exact(m4):
+            lc = self._local_corr(m4[:b], m4[b:], d4)
         h = self.act(self.ref_feat(x4[:b]) + self.ref_corr(torch.cat((lc, d4 / (2 * nl)), 1)))
         h = self.ref_blocks(h)
-        r = self.ref_out(h)
+        r = self.ref_out(h).float()
         k = 2 * self.radius + 1
         d4m = d4 + soft_argmin(lc * self.temp4 + r[:, :k]) - self.radius
         d4 = d4m + r[:, k:]
-        out = self._convex_up(d4 * self.convex, h)
+        with exact(d4):
+            out = self._convex_up(d4 * self.convex, h.float())
         if not self.training:  # clamp only at inference: a ReLU here would stop gradients where d < 0
             out = out.clamp_min(0.0)
         if not all_stages:

@@ -81,7 +81,19 @@ def concat_volume(fl: torch.Tensor, fr: torch.Tensor, levels: int) -> torch.Tens
 def soft_argmin(logits: torch.Tensor, dim: int = 1,
                 confidence: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Expected disparity index under softmax(logits) along ``dim`` (logits = -cost), keepdim;
-    with ``confidence``, also the largest probability (how peaked the distribution is)."""
+    with ``confidence``, also the largest probability (how peaked the distribution is).
+    Always float32, also under autocast: bf16 steps are 1 index at 128-256 (see exact())."""
+    with exact(logits):
+        return _soft_argmin(logits.float(), dim, confidence)
+
+
+def exact(x: torch.Tensor) -> torch.autocast:
+    """Autocast off on ``x``'s device: for disparity arithmetic, soft-argmin and warps, which
+    must stay float32 when the convolutions run in bf16/fp16 (engine ``precision``)."""
+    return torch.autocast(x.device.type, enabled=False)
+
+
+def _soft_argmin(logits: torch.Tensor, dim: int, confidence: bool) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     p = torch.softmax(logits, dim)
     shape = [1] * p.dim()
     shape[dim] = p.shape[dim]

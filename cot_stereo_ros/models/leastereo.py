@@ -19,7 +19,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .base import IMAGENET_MEAN, IMAGENET_STD, StereoModel
-from .layers import concat_volume
+from .layers import concat_volume, soft_argmin
 from .registry import register
 
 # searched architecture (run/sceneflow/best/architecture fixtures)
@@ -165,7 +165,5 @@ class LEAStereo(StereoModel):
         f = self.features(torch.cat((left, right), 0))
         cost = self.matching(concat_volume(f[:b], f[b:], self.levels))  # B x 1 x D/3 x H/3 x W/3
         cost = F.interpolate(cost, size=[self.max_disp, h, w], mode="trilinear", align_corners=False)
-        p = torch.softmax(-cost[:, 0], 1)
-        disp = torch.arange(self.max_disp, device=p.device, dtype=p.dtype).view(1, -1, 1, 1)
-        out = (p * disp).sum(1, keepdim=True)
+        out = soft_argmin(-cost[:, 0])
         return [out] if all_stages else out

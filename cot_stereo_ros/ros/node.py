@@ -77,6 +77,9 @@ PARAMS: dict[str, _Spec] = {
     "scale": _Spec("inference scale: the network sees images resized by this factor; disparity is "
                    "rescaled to the input resolution, so f and the published disparity stay consistent", True,
                    range=(0.1, 1.0)),
+    "precision": _Spec("torch backend: auto (fp16 autocast on CUDA, float32 on the CPU), fp32, bf16 (convolutions "
+                       "in bfloat16; needs a CPU with AVX512-BF16/AMX or CUDA) or fp16 (CUDA)", True,
+                       ("auto", "fp32", "bf16", "fp16")),
     "fill_inconsistent": _Spec("replace the disparity of pixels that fail the left-right consistency check "
                                "(occluded bands, mismatches) by their background row neighbour; runs the "
                                "right-view pass on every frame", True),
@@ -303,7 +306,7 @@ class DisparityNode(Node):
             return StereoEngine(checkpoint=p("checkpoint") or None, backend=p("backend"), device=p("device"),
                                 threads=p("threads") or None, scale=p("scale"), occlusion=p("occlusion.method"),
                                 onnx_path=p("onnx_path") or None, fill_inconsistent=p("fill_inconsistent"),
-                                lr_blend=p("lr_blend"))
+                                lr_blend=p("lr_blend"), precision=p("precision"))
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None
