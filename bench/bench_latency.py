@@ -13,6 +13,8 @@ Weights are random (speed does not depend on them).
 Usage:
     .venv/bin/python bench/bench_latency.py                     # full table (markdown on stdout)
     .venv/bin/python bench/bench_latency.py --runs 7 --threads 2 --backbones fast
+    .venv/bin/python bench/bench_latency.py --backbones fast --backends torch --sizes full --scales 1.0 0.8 \\
+        --precisions auto bf16 --repeat 5                       # the speed goal, robust to a noisy host
     .venv/bin/python bench/bench_latency.py --leastereo-full    # also LEAStereo at 1242x375 (slow, GBs)
     .venv/bin/python bench/bench_latency.py --backbones fast --backends torch --scales 1.0 0.75 0.6
                                                                 # the engine's inference scale (speed knob)
@@ -157,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fast-options", nargs="*", default=[], metavar="JSON",
                    help='also time fast-backbone variants built with these options, e.g. \'{"max_disp": 128}\'')
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="rounds over all configurations (each a fresh subprocess); the table reports medians")
     p.add_argument("--block", type=int, default=3,
                    help="alternate blocks of this many runs of each method and of SGBM (1: interleave run by "
                         "run, which lets each disturb the other's caches and thread pool)")
@@ -176,7 +180,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from cot_stereo_ros.data.synthetic import render_pair
 
-    rows = []
+    configs = _configs(args)
+    results: list[list[dict]] = [[] for _ in configs]
+    errors: dict[int, str] = {}
     with tempfile.TemporaryDirectory() as tmp:
         pairs = {}
         for size in args.sizes:
@@ -184,36 +190,46 @@ def main(argv: list[str] | None = None) -> int:
             s = render_pair(0, {"rig": {"width": w, "height": h}})
             pairs[size] = str(Path(tmp) / f"{size}.npz")
             np.savez(pairs[size], left=s.left, right=s.right)
-        for size, cfg in _configs(args):
-            cmd = [sys.executable, __file__, "--worker", json.dumps(cfg), "--pair", pairs[size],
-                   "--runs", str(args.runs), "--threads", str(args.threads), "--block", str(args.block)]
-            env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), OMP_WAIT_POLICY=args.omp_wait_policy)
-            if args.omp_wait_policy == "default":
-                env.pop("OMP_WAIT_POLICY")
-            res = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if res.returncode != 0:
-                err = (res.stderr.strip().splitlines() or ["?"])[-1]
-                print(f"{size} {_name(cfg)}: FAILED: {err}", file=sys.stderr, flush=True)
-                rows.append({"size": size, "name": _name(cfg), "error": err})
-                continue
-            r = json.loads(res.stdout.strip().splitlines()[-1])
-            r.update(size=size, name=_name(cfg), load=os.getloadavg()[0])
-            rows.append(r)
-            print(f"{size} {r['name']}: {r['median_ms']:.0f} ms (SGBM {r['sgbm_ms']:.0f} ms, x{r['ratio']:.2f}), "
-                  f"peak {r['peak_rss_mb']:.0f} MB, load {r['load']:.1f}", file=sys.stderr, flush=True)
+        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), OMP_WAIT_POLICY=args.omp_wait_policy)
+        if args.omp_wait_policy == "default":
+            env.pop("OMP_WAIT_POLICY")
+        for rep in range(args.repeat):  # round robin: a slow spell of the host hits every configuration
+            for i, (size, cfg) in enumerate(configs):
+                if i in errors:
+                    continue
+                cmd = [sys.executable, __file__, "--worker", json.dumps(cfg), "--pair", pairs[size],
+                       "--runs", str(args.runs), "--threads", str(args.threads), "--block", str(args.block)]
+                res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                if res.returncode != 0:
+                    errors[i] = (res.stderr.strip().splitlines() or ["?"])[-1]
+                    print(f"{size} {_name(cfg)}: FAILED: {errors[i]}", file=sys.stderr, flush=True)
+                    continue
+                r = json.loads(res.stdout.strip().splitlines()[-1])
+                r.update(size=size, name=_name(cfg), load=os.getloadavg()[0], repeat=rep)
+                results[i].append(r)
+                print(f"[{rep + 1}/{args.repeat}] {size} {r['name']}: {r['median_ms']:.0f} ms (SGBM {r['sgbm_ms']:.0f} ms, "
+                      f"x{r['ratio']:.2f}), peak {r['peak_rss_mb']:.0f} MB, load {r['load']:.1f}", file=sys.stderr, flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+        Path(args.json).write_text(json.dumps([r for rs in results for r in rs] +
+                                              [{"name": _name(configs[i][1]), "error": e} for i, e in errors.items()], indent=1))
+    policy = "unset" if args.omp_wait_policy == "default" else args.omp_wait_policy
     print(f"\nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; threads {args.threads}; "
-          f"OMP_WAIT_POLICY={'unset' if args.omp_wait_policy == 'default' else args.omp_wait_policy}; median of {args.runs} runs after one warm-up, in blocks of {args.block} alternating with SGBM; random weights.\n")
-    print("| size | method | median ms | CPU ms | SGBM ms (same run) | ratio to SGBM | peak RSS MB | load avg |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        hw = "x".join(map(str, SIZES[r["size"]][::-1]))
-        if "error" in r:
-            print(f"| {hw} | {r['name']} | failed: {r['error'][:60]} | | | | | |")
+          f"OMP_WAIT_POLICY={policy}; median of {args.runs} runs after one warm-up, in blocks of {args.block} "
+          f"alternating with SGBM; {args.repeat} round(s) over all configurations (medians over rounds, ratio range "
+          f"= lowest and highest round); random weights.\n")
+    print("| size | method | median ms | CPU ms | SGBM ms (same process) | ratio to SGBM | ratio range | peak RSS MB | load avg |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    med = statistics.median
+    for i, (size, cfg) in enumerate(configs):
+        hw = "x".join(map(str, SIZES[size][::-1]))
+        rs = results[i]
+        if not rs:
+            print(f"| {hw} | {_name(cfg)} | failed: {errors.get(i, '?')[:60]} | | | | | | |")
             continue
-        print(f"| {hw} | {r['name']} | {r['median_ms']:.0f} | {r['cpu_ms']:.0f} | {r['sgbm_ms']:.0f} | "
-              f"{r['ratio']:.2f} | {r['peak_rss_mb']:.0f} | {r['load']:.1f} |")
+        ratios = [r["ratio"] for r in rs]
+        print(f"| {hw} | {_name(cfg)} | {med(r['median_ms'] for r in rs):.0f} | {med(r['cpu_ms'] for r in rs):.0f} | "
+              f"{med(r['sgbm_ms'] for r in rs):.0f} | {med(ratios):.2f} | {min(ratios):.2f}-{max(ratios):.2f} | "
+              f"{max(r['peak_rss_mb'] for r in rs):.0f} | {med(r['load'] for r in rs):.1f} |")
     return 0
 
 

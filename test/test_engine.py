@@ -210,3 +210,35 @@ def test_no_checkpoint_means_shipped_default_or_clear_error():
         assert "no shipped weights" in str(exc)
     else:
         assert engine.model_name in ("fast", "leastereo")
+
+
+def test_bad_precision_arguments():
+    with pytest.raises(ValueError, match="unknown precision"):
+        StereoEngine(_Const(), precision="int8")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
+            StereoEngine(_Const(), precision="fp16")
+    with pytest.raises(ValueError, match="needs backend='torch'"):
+        StereoEngine(build_model("fast", max_disp=48), backend="onnxruntime", precision="bf16")
+    assert StereoEngine(_Const()).precision == ("fp16" if torch.cuda.is_available() else "fp32")
+
+
+@pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="this CPU has no native bfloat16")
+def test_bf16_keeps_the_shipped_networks_disparity():
+    """bf16 convolutions, float32 disparity arithmetic: the shipped network's output moves by a
+    fraction of a pixel (convolving everything in bf16, soft-argmin included, moved it 0.56 px on
+    average at 1242x375) and its error against the truth does not grow."""
+    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.metrics import disparity_metrics
+
+    e32 = StereoEngine(None, occlusion="none")
+    e16 = StereoEngine(None, occlusion="none", precision="bf16")
+    assert "bf16" in e16.describe()
+    s = render_pair(1, {"rig": {"width": 624, "height": 192}})
+    d32, d16 = e32.infer(s.left, s.right).disparity, e16.infer(s.left, s.right).disparity
+    assert d16.dtype == np.float32
+    diff = np.abs(d32 - d16)
+    assert np.median(diff) < 0.1 and diff.mean() < 0.2
+    epe32 = disparity_metrics(d32, s.disp_left)["epe_all"]
+    epe16 = disparity_metrics(d16, s.disp_left)["epe_all"]
+    assert epe16 < epe32 + 0.05

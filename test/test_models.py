@@ -288,3 +288,18 @@ def test_checkpoint_missing_a_later_option_rebuilds_the_old_network(tmp_path):
     left, right = pair(1, 24, 48)
     with torch.no_grad():
         assert torch.equal(m(left, right), old(left, right))
+
+
+def test_soft_argmin_stays_float32_under_autocast():
+    from cot_stereo_ros.models.layers import soft_argmin
+
+    logits = torch.randn(1, 24, 5, 7) * 4
+    ref, conf_ref = soft_argmin(logits, confidence=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        d, conf = soft_argmin(logits.bfloat16(), confidence=True)
+    assert d.dtype == torch.float32 and conf.dtype == torch.float32
+    # the bf16 logits carry 8 significant bits; the expectation itself is not rounded to bf16
+    # (which would snap values in 16-24 to steps of 0.125)
+    assert (d - ref).abs().max() < 0.1
+    assert not torch.equal(d, d.bfloat16().float())
+
