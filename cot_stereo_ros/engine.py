@@ -39,10 +39,6 @@ BACKENDS = ("torch", "onnxruntime")
 OCCLUSION = (*OCCLUSION_METHODS, "none")
 ONNX_OPSET = 17
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-# Down to this scale the input pair is resized bilinearly (the 2x2 footprint spans the sample
-# spacing: same D1 as area averaging at 0.8, +0.05 points at 0.5-0.6, 4x cheaper: 0.8 vs 3.4 ms
-# for a 1242x375 pair); below it, by area averaging (docs/BENCHMARKS.md, "Session 9").
-LINEAR_RESIZE_MIN_SCALE = 0.5
 LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/BENCHMARKS.md)
 
 
@@ -335,10 +331,9 @@ class StereoEngine:
         two_views = want_occ or self.fill_inconsistent
         n, h, w, _ = lnp.shape
         hs, ws = h, w
-        if self.scale < 1.0:  # OpenCV resize of the uint8 images (3-5x cheaper than torch's antialias)
+        if self.scale < 1.0:  # area-averaged resize of the uint8 images (OpenCV: 3-5x cheaper than torch's antialias)
             hs, ws = max(1, round(h * self.scale)), max(1, round(w * self.scale))
-            interp = cv2.INTER_LINEAR if self.scale >= LINEAR_RESIZE_MIN_SCALE else cv2.INTER_AREA
-            lnp, rnp = _resize_batch(lnp, ws, hs, interp), _resize_batch(rnp, ws, hs, interp)
+            lnp, rnp = _resize_batch(lnp, ws, hs, cv2.INTER_AREA), _resize_batch(rnp, ws, hs, cv2.INTER_AREA)
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).float().div_(255.0)  # noqa: E731
         lt, rt = to_t(lnp), to_t(rnp)
         with self._lock, torch.inference_mode():
