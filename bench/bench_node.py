@@ -30,10 +30,6 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-# Idle OpenMP threads sleep instead of spinning: on a shared machine spinning threads of one
-# process steal the cores another one needs (see "Latency" in docs/BENCHMARKS.md). Set before torch.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -73,7 +69,7 @@ def _engines(args: argparse.Namespace, tmp: Path):
         for backend in args.backends:
             yield backbone, backend, (lambda c=ckpt, b=backend: StereoEngine(
                 checkpoint=c, backend=b, device="cpu", threads=args.threads or None, scale=args.scale,
-                occlusion="none"))
+                occlusion="none", precision=args.precision if b == "torch" else "auto"))
 
 
 def _sample(args: argparse.Namespace):
@@ -207,6 +203,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input-hz", type=float, default=30.0)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--scale", type=float, default=1.0)
+    ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                    help="StereoEngine precision of the torch engines (bf16: CPUs with AVX512-BF16/AMX)")
+    ap.add_argument("--omp-wait-policy", default="PASSIVE", choices=["PASSIVE", "ACTIVE", "default"],
+                    help="idle OpenMP threads sleep (PASSIVE, the default here: the probe process publishing "
+                         "at 30 Hz shares the cores, and spinning threads steal them), spin (ACTIVE), or "
+                         "spin briefly then sleep (default: the variable unset, what a user gets)")
     ap.add_argument("--width", type=int, default=1242)
     ap.add_argument("--height", type=int, default=375)
     ap.add_argument("--probe-timeout", type=float, default=3600.0)
@@ -215,6 +217,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.probe:
         return probe(args)
+    if args.omp_wait_policy == "default":  # read when torch loads its OpenMP runtime, i.e. later
+        os.environ.pop("OMP_WAIT_POLICY", None)
+    else:
+        os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(150, 230)))
     load0 = os.getloadavg()[0]
     rows = []
@@ -233,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr, flush=True)
     print(f"\n{args.width}x{args.height} rgb8 pairs, {platform.machine()}, {os.cpu_count()} CPUs, scale {args.scale:g}, "
           f"up to {args.frames} latency samples, sustained window >= {args.seconds:g} s at {args.input_hz:g} Hz "
-          f"input; OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}; load average {load0:.1f} at start, "
+          f"input; precision {args.precision}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; load average {load0:.1f} at start, "
           f"{os.getloadavg()[0]:.1f} at end\n")
     print("| engine | backend | latency median (ms) | latency max (ms) | of which inference (ms) | samples | "
           "sustained rate (Hz) |")
