@@ -273,7 +273,8 @@ def test_invalid_parameters_rejected_with_reason(harness):
 
 @pytest.mark.parametrize("name,value,words", [("backend", "tensorrt", "backend must be one of"),
                                               ("device", "gpu", "device must be cpu, cuda"),
-                                              ("scale", 1.5, "scale")])
+                                              ("scale", 1.5, "scale"),
+                                              ("precision", "int8", "precision must be one of")])
 def test_bad_startup_parameter_is_one_clear_error(ros_context, name, value, words):
     with pytest.raises(NodeConfigError, match=words):
         DisparityNode(engine=FakeEngine(), context=ros_context, parameter_overrides=[Parameter(name, value=value)])
@@ -283,6 +284,17 @@ def test_missing_checkpoint_is_one_clear_error(ros_context, tmp_path):
     pytest.importorskip("cot_stereo_ros.engine")
     with pytest.raises(NodeConfigError, match="cannot load the model: .*nope.pt"):
         DisparityNode(context=ros_context, parameter_overrides=[Parameter("checkpoint", value=str(tmp_path / "nope.pt"))])
+
+
+def test_precision_parameter_reaches_the_engine(ros_context):
+    torch = pytest.importorskip("torch")
+    want = "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+    node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("precision", value=want)])
+    try:
+        assert node.engine.precision == want
+        assert (want in node.summary()) == (want == "bf16")  # describe() names a low precision
+    finally:
+        node.destroy_node()
 
 
 # --- synchronisation -------------------------------------------------------------------------------
