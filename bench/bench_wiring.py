@@ -43,12 +43,14 @@ def shift_batch(b: int, h: int, w: int, max_shift: int, g: torch.Generator):
     return left, right, disp, valid
 
 
-def train(backbone: str, iters: int, lr: float = 1e-3, seed: int = 0, log=print, cfg: dict | None = None) -> float:
+def train(backbone: str, iters: int, lr: float = 1e-3, seed: int = 0, log=print, cfg: dict | None = None,
+          clip: float | None = None, warmup: int = 0) -> float:
     cfg = cfg or SIZES[backbone]
     (h, w), max_shift = cfg["size"], cfg["max_shift"]
     torch.manual_seed(seed)
     model = build_model(backbone, max_disp=cfg["max_disp"])
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda it: min(1.0, (it + 1) / warmup) if warmup else 1.0)
     g, t0, epe = torch.Generator().manual_seed(seed + 1), time.time(), float("nan")
     held_out = shift_batch(8, h, w, max_shift, torch.Generator().manual_seed(99))
     for it in range(iters + 1):
@@ -65,7 +67,10 @@ def train(backbone: str, iters: int, lr: float = 1e-3, seed: int = 0, log=print,
         loss = sum(F.smooth_l1_loss(p[v], d[v]) for p in model(l, r, all_stages=True))
         opt.zero_grad()
         loss.backward()
+        if clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
         opt.step()
+        sched.step()
     return epe
 
 
@@ -75,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=300)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clip", type=float, default=None, help="clip the gradient norm to this (the trainer's grad_clip)")
+    p.add_argument("--warmup", type=int, default=0, help="linear learning-rate warm-up over this many steps")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="image size (default per backbone)")
     p.add_argument("--max-disp", type=int, help="network max_disp (default per backbone)")
@@ -88,8 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         cfg["max_disp"] = args.max_disp
     if args.max_shift:
         cfg["max_shift"] = args.max_shift
-    print(f"{args.backbone}: {cfg}, lr {args.lr}, seed {args.seed}", flush=True)
-    epe = train(args.backbone, args.iters, args.lr, args.seed, log=lambda s: print(s, flush=True), cfg=cfg)
+    print(f"{args.backbone}: {cfg}, lr {args.lr}, seed {args.seed}, clip {args.clip}, warmup {args.warmup}", flush=True)
+    epe = train(args.backbone, args.iters, args.lr, args.seed, log=lambda s: print(s, flush=True), cfg=cfg,
+                clip=args.clip, warmup=args.warmup)
     print(f"final EPE {epe:.3f} px: {'PASS' if epe < 1 else 'FAIL'} (< 1 px)")
     return 0 if epe < 1 else 1
 
