@@ -219,7 +219,8 @@ def _shift_batch(b, h, w, max_shift, g):
 
 
 def test_fast_wiring_reaches_subpixel_epe():
-    """LEAStereo's run of the same check is bench/bench_wiring.py (too slow for the suite)."""
+    """LEAStereo's run of the same check is bench/bench_wiring.py --clip 1.0 (about 1,000 steps,
+    10+ minutes: too slow for the suite)."""
     torch.manual_seed(0)
     h, w, max_shift = 48, 96, 16
     m = build_model("fast", max_disp=32)
