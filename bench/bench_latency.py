@@ -110,6 +110,7 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
 
 def _configs(args) -> list[tuple[str, dict]]:
     out = []
+    precisions = [{} if p == "auto" else {"precision": p} for p in args.precisions]
     for size in args.sizes:
         out += [(size, {"kind": "sgbm"}), (size, {"kind": "bm"})]
         for backbone in args.backbones:
@@ -118,15 +119,13 @@ def _configs(args) -> list[tuple[str, dict]]:
             for scale in args.scales:
                 sc = {} if scale == 1.0 else {"scale": scale}
                 for backend in args.backends:
-                    for prec in (args.precisions if backend == "torch" else ["auto"]):
-                        pc = {} if prec == "auto" else {"precision": prec}
+                    for pc in (precisions if backend == "torch" else [{}]):
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": backend, **sc, **pc}))
                 if backbone == "fast":
                     for opts in args.fast_options:  # architecture variants (random weights)
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                            "options": json.loads(opts), **sc}))
-                    for prec in args.precisions:
-                        pc = {} if prec == "auto" else {"precision": prec}
+                    for pc in precisions:
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
                                            **sc, **pc}))
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,

@@ -85,7 +85,7 @@ def _resolve_device(device: str) -> torch.device:
     return dev
 
 
-_AUTOCAST = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+_AUTOCAST = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def _resolve_precision(precision: str, backend: str, device: torch.device) -> str:
@@ -222,8 +222,8 @@ class StereoEngine:
     object is used as is: the engine moves it to ``device`` and puts it in eval mode. ``backend``: "torch" | "onnxruntime" (``onnx_path`` optional, see module doc).
     ``device``: "cpu" | "cuda" | "cuda:N" | "auto" (torch backend).
     ``precision`` (torch backend): "auto" (fp16 autocast on CUDA, float32 on the CPU), "fp32",
-    "bf16" (autocast: convolutions in bfloat16; on CPUs with native bf16 (AVX512-BF16/AMX) ~1.2x
-    faster at the same accuracy, docs/BENCHMARKS.md) or "fp16" (CUDA only). The disparity
+    "bf16" (autocast: convolutions in bfloat16; on CPUs with native bf16 (AVX512-BF16/AMX)
+    1.1-1.3x faster at the same accuracy, docs/BENCHMARKS.md) or "fp16" (CUDA only). The disparity
     arithmetic (soft-argmin, warps, upsampling) stays float32 in every mode.
     ``threads``: CPU threads (torch: ``torch.set_num_threads``, process-wide; ORT: intra-op).
     On a shared, overloaded CPU set ``OMP_WAIT_POLICY=PASSIVE`` before starting Python: idle
@@ -258,7 +258,6 @@ class StereoEngine:
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
         self.precision = _resolve_precision(precision, backend, self.device)  # "fp32" | "bf16" | "fp16"
-        self.autocast_dtype = _AUTOCAST[self.precision]
         if backend == "onnxruntime" and self.device.type != "cpu":
             raise ValueError("the onnxruntime backend runs on the CPU here; use backend='torch' for CUDA")
         if self.threads and backend == "torch":
@@ -303,7 +302,7 @@ class StereoEngine:
         prov = self.meta.get("provenance") or {}
         steps = f", {prov['steps']} steps" if "steps" in prov else ""
         threads = f", {self.threads} threads" if self.threads else ""
-        amp = f" {self.precision}" if self.autocast_dtype is not None else ""
+        amp = f" {self.precision}" if self.precision != "fp32" else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
@@ -315,8 +314,8 @@ class StereoEngine:
         if self._onnx is not None:
             return self._onnx(left, right, self._info["size_divisor"])
         left, right = left.to(self.device), right.to(self.device)
-        if self.autocast_dtype is not None:
-            with torch.autocast(self.device.type, dtype=self.autocast_dtype):
+        if self.precision != "fp32":
+            with torch.autocast(self.device.type, dtype=_AUTOCAST[self.precision]):
                 return self.model(left, right).float()
         return self.model(left, right)
 

@@ -295,7 +295,7 @@ def test_soft_argmin_stays_float32_under_autocast():
     from cot_stereo_ros.models.layers import soft_argmin
 
     logits = torch.randn(1, 24, 5, 7) * 4
-    ref, conf_ref = soft_argmin(logits, confidence=True)
+    ref, _ = soft_argmin(logits, confidence=True)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         d, conf = soft_argmin(logits.bfloat16(), confidence=True)
     assert d.dtype == torch.float32 and conf.dtype == torch.float32
@@ -303,4 +303,3 @@ def test_soft_argmin_stays_float32_under_autocast():
     # (which would snap values in 16-24 to steps of 0.125)
     assert (d - ref).abs().max() < 0.1
     assert not torch.equal(d, d.bfloat16().float())
-

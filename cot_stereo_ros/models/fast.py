@@ -36,7 +36,7 @@ wiring check (supervised random-shift pairs, test/test_models.py):
 - NHWC (channels_last) memory: 3-10x faster small-channel convs with oneDNN; 1x1 convs run as
   GEMMs; the group-wise correlation is one product with an unfolded view + one GEMM;
 - low precision (engine ``precision`` bf16/fp16, autocast): the convolutions and the group-wise
-  volume run in bf16 (~1.3-1.9x faster with AMX), the estimates, the 1/4 local correlation and the
+  volume run in bf16 (the engine call 1.1-1.3x faster with AMX), the estimates, the 1/4 local correlation and the
   upsampling stay float32: held-out D1 11.11 -> 11.13 %; with the local correlation in bf16 too,
   12.91 % and no faster; everything in bf16 (soft-argmin included), 12.89 %;
 - 32 channels at 1/8 and 16 in the refinement: 85k parameters without the context stage, 109k

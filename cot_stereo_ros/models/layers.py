@@ -84,22 +84,18 @@ def soft_argmin(logits: torch.Tensor, dim: int = 1,
     with ``confidence``, also the largest probability (how peaked the distribution is).
     Always float32, also under autocast: bf16 steps are 1 index at 128-256 (see exact())."""
     with exact(logits):
-        return _soft_argmin(logits.float(), dim, confidence)
+        p = torch.softmax(logits.float(), dim)
+        shape = [1] * p.dim()
+        shape[dim] = p.shape[dim]
+        idx = torch.arange(p.shape[dim], device=p.device, dtype=p.dtype).view(shape)
+        d = (p * idx).sum(dim, keepdim=True)
+        return (d, p.amax(dim, keepdim=True)) if confidence else d
 
 
 def exact(x: torch.Tensor) -> torch.autocast:
     """Autocast off on ``x``'s device: for disparity arithmetic, soft-argmin and warps, which
     must stay float32 when the convolutions run in bf16/fp16 (engine ``precision``)."""
     return torch.autocast(x.device.type, enabled=False)
-
-
-def _soft_argmin(logits: torch.Tensor, dim: int, confidence: bool) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-    p = torch.softmax(logits, dim)
-    shape = [1] * p.dim()
-    shape[dim] = p.shape[dim]
-    idx = torch.arange(p.shape[dim], device=p.device, dtype=p.dtype).view(shape)
-    d = (p * idx).sum(dim, keepdim=True)
-    return (d, p.amax(dim, keepdim=True)) if confidence else d
 
 
 def convex_upsample(disp: torch.Tensor, mask: torch.Tensor, factor: int) -> torch.Tensor:
