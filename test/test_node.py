@@ -378,6 +378,8 @@ def test_every_bad_input_is_skipped_and_the_node_keeps_serving(harness):
     serve_next(7)
     # 4. the model raises on one frame
     h.publish(8 * SEC, *textured_pair(marker=13))
+    # (before the next pair: a pair still pending when a newer one arrives is dropped, latest wins)
+    wait_for(lambda: h.node.statistics().get("failed", 0) == 1, 10, "the failing frame to be processed")
     serve_next(9)
     # 5. NaN out of the model: published, every pixel invalid, depth all NaN
     h.publish(10 * SEC, *textured_pair(marker=14))
