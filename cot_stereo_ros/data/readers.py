@@ -129,6 +129,25 @@ def write_kitti_disparity(path: str | Path, disp: np.ndarray, valid: np.ndarray 
         f.write(buf.tobytes())
 
 
+def read_middlebury_calib(path: str | Path) -> dict[str, float]:
+    """The scalar entries of a Middlebury/ETH3D ``calib.txt`` (``ndisp``, ``baseline``, ``doffs``,
+    ``width``, ...) as floats; the ``cam0``/``cam1`` matrices are skipped. Missing or unreadable: {}."""
+    out: dict[str, float] = {}
+    try:
+        text = Path(path).read_text(errors="replace")
+    except OSError:
+        return out
+    for line in text.splitlines():
+        key, sep, value = line.partition("=")
+        if not sep or value.strip().startswith("["):
+            continue
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            continue
+    return out
+
+
 def _read_scaled_png(path: Path, scale: float) -> tuple[np.ndarray, np.ndarray]:
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
@@ -224,7 +243,12 @@ class FolderReader:
                     valid &= m > 0
                 else:
                     occ = m > 127
-        return StereoPair(e.name, left, right, disp, valid, occ, {"layout": self.layout, **self.meta})
+        meta = {"layout": self.layout, **self.meta}
+        if self.layout == "middlebury":
+            calib = read_middlebury_calib(e.left.parent / "calib.txt")
+            if calib:
+                meta["calib"] = calib
+        return StereoPair(e.name, left, right, disp, valid, occ, meta)
 
     def __iter__(self):
         for i in range(len(self)):
@@ -445,6 +469,6 @@ def save_motorcycle_folder(root: str | Path) -> Path:
 
 __all__: Sequence[str] = (
     "DatasetError", "FolderReader", "StereoPair", "LAYOUTS", "detect_layout", "open_folder", "read_pfm", "write_pfm",
-    "read_image", "write_image", "read_kitti_disparity", "write_kitti_disparity", "save_synthetic_folder",
+    "read_image", "write_image", "read_kitti_disparity", "read_middlebury_calib", "write_kitti_disparity", "save_synthetic_folder",
     "save_motorcycle_folder",
 )

@@ -1,0 +1,185 @@
+"""Accuracy on real photographs: the network against OpenCV SGBM, in the same run.
+
+Groups (each scored on all pixels with ground truth and on the non-occluded ones):
+
+- ``kitti2012``: ``DATA/real_dev/kitti2012`` (the driving domain; sparse lidar truth, ``disp_occ``
+  only, so "noc" equals "all" there);
+- ``eth3d``: ``DATA/real_dev/eth3d`` (grey, small disparities; ``mask0nocc.png``);
+- ``middlebury2014Q``: ``DATA/real_dev/middlebury2014Q`` (``mask0nocc.png``);
+- ``motorcycle``: the Middlebury 2014 Motorcycle pair that scikit-image installs (no occlusion mask).
+
+Configurations (``--configs``): ``node`` (what disparity_node publishes with its shipped defaults:
+the two-view pass with the left-right fill and blend), ``network`` (the left view's estimate
+alone), ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has
+it, else fp32) and ``sgbm`` (``baselines.sgbm_disparity``, KITTI-filled by the metrics). SGBM's
+range is the scene's ``ndisp`` from ``calib.txt`` rounded up to 16 where it is plausible (below
+half the width: Middlebury), else 128 (KITTI, ETH3D, whose calib.txt says ndisp = width).
+Metrics: ``cot_stereo_ros.metrics`` (D1 = error > 3 px and > 5 %, bad-2, EPE), pooled over the
+pixels of a group. The data folder is an argument; it is not part of the repository.
+
+Usage:
+    .venv/bin/python bench/bench_real.py ../shared/data [--checkpoint PATH | --checkpoint NAME=PATH ...]
+        [--groups kitti2012,eth3d,middlebury2014Q,motorcycle] [--configs node,network,realtime,sgbm]
+        [--json out.json] [--markdown out.md]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
+CONFIGS = ("node", "network", "realtime", "sgbm")
+REALTIME_SCALE = 0.8  # README's real-time recipe
+METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
+
+
+def group_folder(data: Path, group: str, scratch: Path) -> Path:
+    """The dataset folder of a group (the Motorcycle pair is written to ``scratch`` first)."""
+    if group == "motorcycle":
+        from cot_stereo_ros.data.readers import save_motorcycle_folder
+
+        return save_motorcycle_folder(scratch / "motorcycle")
+    return data / "real_dev" / group
+
+
+def sgbm_range(pair) -> int:
+    """SGBM's disparity range for a pair: calib.txt's ndisp (rounded up to 16) when plausible, else 128."""
+    ndisp = (pair.meta.get("calib") or {}).get("ndisp")
+    width = pair.left.shape[1]
+    if ndisp and 0 < ndisp < width / 2:
+        return int(max(128, 16 * math.ceil(ndisp / 16)))
+    return 128
+
+
+def _bf16_ok() -> bool:
+    import torch
+
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict[str, Callable]:
+    """``{column label: f(pair) -> disparity}`` for every configuration x checkpoint."""
+    from cot_stereo_ros.baselines import sgbm_disparity
+    from cot_stereo_ros.engine import StereoEngine
+
+    runners: dict[str, Callable] = {}
+    for cfg in configs:
+        if cfg == "sgbm":
+            runners["sgbm"] = lambda p: sgbm_disparity(p.left, p.right, num_disp=sgbm_range(p))
+            continue
+        for name, ckpt in checkpoints.items():
+            if cfg == "node":
+                eng = StereoEngine(ckpt, fill_inconsistent=True)
+            elif cfg == "network":
+                eng = StereoEngine(ckpt, occlusion="none")
+            else:
+                eng = StereoEngine(ckpt, occlusion="none", scale=REALTIME_SCALE,
+                                   precision="bf16" if _bf16_ok() else "fp32")
+            label = cfg if len(checkpoints) == 1 else f"{name}:{cfg}"
+            runners[label] = (lambda e: lambda p: np.asarray(e.infer(p.left, p.right).disparity, np.float32))(eng)
+    return runners
+
+
+def run(data: Path, groups: list[str], configs: list[str], checkpoints: dict[str, str | None],
+        log: Callable[[str], Any] = print) -> dict[str, Any]:
+    """Score every runner on every pair of every group; pooled metrics per group and per pair."""
+    from cot_stereo_ros.data.readers import open_folder
+    from cot_stereo_ros.metrics import combine, disparity_metrics
+
+    runners = make_runners(configs, checkpoints)
+    results: dict[str, Any] = {"groups": {}, "per_pair": {}}
+    with tempfile.TemporaryDirectory() as scratch:
+        for g in groups:
+            reader = open_folder(group_folder(data, g, Path(scratch)))
+            per: dict[str, list[dict]] = {k: [] for k in runners}
+            rows = []
+            t0 = time.perf_counter()
+            for i in range(len(reader)):
+                pair = reader[i]
+                if pair.disp is None:
+                    continue
+                row = {"name": pair.name}
+                for label, fn in runners.items():
+                    d = fn(pair)
+                    s = disparity_metrics(d, pair.disp, valid=pair.valid, occ=pair.occ)
+                    per[label].append(s)
+                    row[label] = {k: s[k] for k in ("d1_all", "epe_all", "bad2_all")}
+                rows.append(row)
+            results["groups"][g] = {label: combine(v) for label, v in per.items()}
+            results["groups"][g]["_pairs"] = len(rows)
+            results["per_pair"][g] = rows
+            log(f"{g}: {len(rows)} pairs, {time.perf_counter() - t0:.0f} s")
+    return results
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """One table: group x region rows, a column per configuration, and D1 / SGBM's D1 where SGBM ran."""
+    groups = results["groups"]
+    labels = [k for k in next(iter(groups.values())) if not k.startswith("_")]
+    head = ["group (pairs)", "pixels", "metric"] + labels
+    if "sgbm" in labels:
+        head += [f"{lb} / sgbm" for lb in labels if lb != "sgbm"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g, res in groups.items():
+        for region in ("all", "noc"):
+            if not all(np.isfinite(res[lb].get(f"d1_{region}", float("nan"))) for lb in labels):
+                continue
+            for key, name, fmt in METRICS:
+                vals = [res[lb][f"{key}_{region}"] for lb in labels]
+                row = [f"{g} ({res['_pairs']})", region, name] + [fmt.format(v) for v in vals]
+                if "sgbm" in labels:
+                    ref = res["sgbm"][f"{key}_{region}"]
+                    row += [f"{res[lb][f'{key}_{region}'] / ref:.2f}x" for lb in labels if lb != "sgbm"]
+                lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("data", type=Path, help="the shared data folder (holds real_dev/)")
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="network checkpoint, or NAME=PATH; repeat to compare (default: the shipped weights)")
+    p.add_argument("--groups", default=",".join(GROUPS), help=f"comma-separated subset of {','.join(GROUPS)}")
+    p.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated subset of {','.join(CONFIGS)}")
+    p.add_argument("--json", type=Path, help="write every figure (pooled and per pair) here")
+    p.add_argument("--markdown", type=Path, help="write the table here")
+    args = p.parse_args(argv)
+    groups = [g for g in args.groups.split(",") if g]
+    configs = [c for c in args.configs.split(",") if c]
+    bad = [g for g in groups if g not in GROUPS] + [c for c in configs if c not in CONFIGS]
+    if bad:
+        p.error(f"unknown group/config {bad} (groups: {GROUPS}, configs: {CONFIGS})")
+    checkpoints: dict[str, str | None] = {}
+    for spec in args.checkpoint or ["shipped"]:
+        name, _, path = spec.rpartition("=") if "=" in spec else (Path(spec).stem, "", spec)
+        checkpoints[name] = None if path == "shipped" else path
+    res = run(args.data, groups, configs, checkpoints, log=lambda s: print(s, file=sys.stderr))
+    table = markdown(res)
+    print(table)
+    if args.json:
+        args.json.write_text(json.dumps(_finite({"checkpoints": checkpoints, **res}), indent=1))
+    if args.markdown:
+        args.markdown.write_text(table + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
