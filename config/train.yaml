@@ -14,6 +14,8 @@ coteach:
   l2: 0.01              # data-augmentation weight (not in the paper; 0.1 measured to stall learning from scratch)
   l3: 0.0               # occluded-pixel prior (not in the paper): pixels dropped from L_ph held near a frozen copy of
                         # the initial network (smooth L1 weighted by O); 0: off
+  proxy: 0.0            # proxy supervision (not in the paper; Tonioni et al. 2017): weight of smooth L1 on the
+                        # confident SGBM matches of each training pair (section proxy below); 0: off
   alpha: 0.85           # SSIM / L1 balance of L_ph
   smooth_normalize: true    # divide D by its mean inside L_sm (scale-free l1)
   smooth_order: 1           # 1: the paper's first-order L_sm; 2: second-order (zero on slanted planes)
@@ -21,6 +23,15 @@ coteach:
   occlusion: range       # range (range map, Wang et al. 2018) | lrcheck (left-right check) | union (either)
   grad_clip: 1.0        # max gradient norm per network (null: off)
   stage_weights: null   # supervised: loss weight per stage, coarse to fine, e.g. [0.5, 0.7, 1.0] (null: final only)
+proxy:                  # confident classical matches, cot_stereo_ros.proxy.ProxyConfig (used when coteach.proxy > 0)
+  num_disp: 192         # SGBM range (multiple of 16)
+  block_size: 5
+  uniqueness: 15        # SGBM uniqueness ratio, percent
+  lr_tolerance: 1.0     # left-right check against SGBM on the mirrored pair, pixels (0: OpenCV's own check only)
+  speckle_size: 200     # SGBM speckle filter window (pixels) and range
+  speckle_range: 2
+  min_disparity: 1.0    # drop matches below this (far field, sky)
+  agree_network: null   # keep only matches the starting network agrees with within this many px (null: off)
 schedule:
   epochs: 20            # T_max in epochs (used when steps is null)
   steps: null           # T_max in optimiser steps (wins over epochs)

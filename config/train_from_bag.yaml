@@ -21,6 +21,9 @@ scale: 1.0              # resize the rectified pairs before caching (e.g. 0.5 fo
 cache: null             # pair cache folder; null: $COT_STEREO_CACHE or ~/.cache/cot_stereo_ros/pairs
 init: default           # default (shipped weights) | scratch | a checkpoint path
 val_fraction: 0.1       # the end of the drive held out for the before/after report
+safety:                 # never ship a worse network silently (--keep-worse overrides)
+  tolerance: 0.0        # the adapted weights are kept only if the held-out photometric error rises by at most this
+                        # fraction (0.0: it must not rise); otherwise OUT/adapted.pt holds the starting weights
 report:
   figure_pairs: 3       # held-out pairs shown in before_after.png
   eval_pairs: 20        # held-out pairs used for the photometric error (the first N)

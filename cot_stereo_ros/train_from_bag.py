@@ -72,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "Defaults come from config/train_from_bag.yaml; every flag overrides it.",
     )
     p.add_argument("bags", nargs="+", metavar="BAG",
-                   help="ROS 1 .bag file(s) (several = one drive), a ROS 2 bag folder, or .db3/.mcap file(s)")
+                   help="ROS 1 .bag file(s) (several = one drive), a ROS 2 bag folder, .db3/.mcap file(s), or "
+                        "folder(s) of rectified pairs (left/ + right/ images, or a layout evaluate reads)")
     p.add_argument("--out", default=None, help="output folder (default: runs/train_from_bag/<first bag name>)")
     p.add_argument("--init", default=None,
                    help="starting weights: 'default' (the shipped weights), 'scratch', or a checkpoint path "
@@ -117,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set train.optim.lr=1e-4 --set select.rate_hz=5")
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g.add_argument("--keep-worse", action="store_true",
+                   help="write the adapted weights even when the held-out check finds them worse than the starting "
+                        "weights (default: keep the starting weights and say so)")
     return p
 
 
@@ -192,14 +196,19 @@ class Evaluation:
     """Photometric error of a network on held-out pairs, and the maps shown in the figure."""
 
     l1_in_view: float  # mean |L - warp(R, d)| in grey levels over pixels whose match is in the right image
-    l1_visible: float  # the same over pixels the network also calls non-occluded
-    occluded_fraction: float
+    l1_visible: float  # the same over pixels that pass the left-right check
+    occluded_fraction: float  # fraction of pixels failing the left-right check (occluded or inconsistent)
     pairs: int
     maps: list[tuple[np.ndarray, np.ndarray]]  # (disparity, occlusion) of the figure pairs
 
-    def as_dict(self) -> dict[str, float]:
-        return {"photometric_l1_in_view": self.l1_in_view, "photometric_l1_non_occluded": self.l1_visible,
-                "occluded_fraction": self.occluded_fraction, "pairs": self.pairs}
+    def as_dict(self) -> dict[str, float | None]:
+        """JSON-ready figures (None where a network left no pixel to score: NaN output, all out of view)."""
+        def num(v: float) -> float | None:
+            return float(v) if math.isfinite(v) else None
+
+        return {"photometric_l1_in_view": num(self.l1_in_view), "photometric_l1_non_occluded": num(self.l1_visible),
+                "occluded_fraction": self.occluded_fraction, "lr_failure_fraction": self.occluded_fraction,
+                "pairs": self.pairs}
 
 
 def evaluate(checkpoint: Path, cache, indices: Sequence[int], figure_pairs: int, device: str = "cpu") -> Evaluation:
@@ -209,7 +218,7 @@ def evaluate(checkpoint: Path, cache, indices: Sequence[int], figure_pairs: int,
     from cot_stereo_ros.engine import StereoEngine
     from cot_stereo_ros.warp import warp_right_to_left
 
-    engine = StereoEngine(checkpoint=str(checkpoint), device=device if device != "auto" else "cpu")
+    engine = StereoEngine(checkpoint=str(checkpoint), device=device if device != "auto" else "cpu", occlusion="lrcheck")
     sums = np.zeros(3)
     counts = np.zeros(2)
     maps = []
@@ -230,8 +239,9 @@ def evaluate(checkpoint: Path, cache, indices: Sequence[int], figure_pairs: int,
         if n < figure_pairs:
             maps.append((disp, occ))
     k = max(len(indices), 1)
-    return Evaluation(float(sums[0] / max(counts[0], 1)), float(sums[1] / max(counts[1], 1)), float(sums[2] / k),
-                      len(indices), maps)
+    # no pixel to score (non-finite output, every match out of view) is the worst result, not a zero error
+    l1 = [float(sums[j] / counts[j]) if counts[j] else math.inf for j in (0, 1)]
+    return Evaluation(l1[0], l1[1], float(sums[2] / k), len(indices), maps)
 
 
 # ------------------------------------------------------------------------------------- report
@@ -356,6 +366,34 @@ def _fmt_time(s: float) -> str:
     return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
 
 
+def pair_folders(inputs: Sequence[str]) -> list[Path] | None:
+    """The inputs as folders of rectified pairs, or None when they are bags (checked by the bag reader).
+    A mix, or a folder that is neither, is an AdaptError."""
+    from cot_stereo_ros.data.folder_pairs import has_bag_files, is_pair_folder
+
+    paths = [Path(p).expanduser() for p in inputs]
+    kinds = [is_pair_folder(p) for p in paths]
+    if not any(kinds):
+        for p in paths:
+            if p.is_dir() and not (p / "metadata.yaml").is_file() and not has_bag_files(p):
+                raise AdaptError(f"{p}: neither a bag folder (metadata.yaml, .bag/.mcap/.db3 files) nor a folder of "
+                                 "rectified pairs (left/ + right/ images, or a KITTI/Middlebury/ETH3D layout)")
+        return None
+    if not all(kinds):
+        raise AdaptError("give either bags or folders of rectified pairs, not both")
+    return paths
+
+
+def safety_verdict(before: Evaluation | None, after: Evaluation | None, tolerance: float) -> str:
+    """'better', 'worse' (held-out photometric error up by more than ``tolerance``, relative) or
+    'unchecked' (no held-out pairs)."""
+    if before is None or after is None:
+        return "unchecked"
+    if not math.isfinite(after.l1_in_view):
+        return "worse"
+    return "worse" if after.l1_in_view > before.l1_in_view * (1.0 + tolerance) else "better"
+
+
 # ------------------------------------------------------------------------------------- main
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
@@ -366,11 +404,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cot_stereo_ros.fileio import atomic_write
 
     cfg = load_settings(args)
-    bag_paths = resolve_bag_paths(args.bags)  # missing path / not a bag: before anything else
+    folders = pair_folders(args.bags)
+    bag_paths = folders or resolve_bag_paths(args.bags)  # missing path / not a bag: before anything else
     opts = extract_options(cfg)
     opts.validate()
     tcfg = trainer_config(cfg)
     init = resolve_init(cfg["init"])
+    tolerance = float((cfg.get("safety") or {}).get("tolerance", 0.0))
     out = Path(args.out) if args.out else Path("runs") / "train_from_bag" / bag_paths[0].stem
     progress = not args.no_progress and sys.stderr.isatty()
     say = print
@@ -378,7 +418,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     say(f"train_from_bag: {', '.join(map(str, bag_paths))} -> {out}")
     say(f"init: {init if init else 'scratch (random weights)'}")
     t0 = time.monotonic()
-    cache, reused = build_cache(bag_paths, opts, cfg["cache"], log=say, progress=progress, rebuild=args.rebuild_cache)
+    if folders:
+        from cot_stereo_ros.data.folder_pairs import FolderPairs
+
+        cache, reused = FolderPairs(folders), False
+    else:
+        cache, reused = build_cache(bag_paths, opts, cfg["cache"], log=say, progress=progress, rebuild=args.rebuild_cache)
     t_extract = time.monotonic() - t0
     n = len(cache)
     train_idx, val_idx = split_indices(n, float(cfg["val_fraction"]))
@@ -420,9 +465,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     t_train = time.monotonic() - t1
     after = evaluate(result.checkpoint, cache, eval_idx, int(rep_cfg["figure_pairs"]), device) if eval_idx else None
 
+    verdict = safety_verdict(before, after, tolerance)
+    keep_start = verdict == "worse" and not args.keep_worse
     adapted = out / "adapted.pt"
     with atomic_write(adapted) as f:
-        f.write(Path(result.checkpoint).read_bytes())
+        f.write(Path(init_ckpt if keep_start else result.checkpoint).read_bytes())
+    if verdict == "worse":
+        say(f"WARNING: the adapted network is worse on the held-out pairs (photometric error {before.l1_in_view:.3f} "
+            f"-> {after.l1_in_view:.3f}, tolerance {100 * tolerance:g} %): "
+            + (f"{adapted} holds the adapted weights anyway (--keep-worse)" if args.keep_worse else
+               f"{adapted} holds the STARTING weights; the adapted ones stay in {result.checkpoint} "
+               "(--keep-worse to write them)"))
+    elif verdict == "unchecked":
+        say("note: no held-out pairs, so the adapted network was not checked against the starting weights")
     with atomic_write(out / "loss_curve.png") as f:
         f.write(loss_curve_png(result.history))
     if before is not None and after is not None:
@@ -442,6 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "before": before.as_dict() if before else None,
         "after": after.as_dict() if after else None,
         "checkpoint": str(adapted),
+        "check": {"verdict": verdict, "tolerance": tolerance, "kept_starting_weights": keep_start,
+                  "adapted_weights": str(result.checkpoint)},
         "loss": [{"step": h["step"], "loss": h["loss"]} for h in result.history if "loss" in h],
     }
     with atomic_write(out / "report.json", "w") as f:
@@ -449,12 +506,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     with atomic_write(out / "report.md", "w") as f:
         f.write(report_markdown(report))
     if before and after:
+        say(f"held-out pixels failing the left-right check: {before.occluded_fraction:.3f} before -> "
+            f"{after.occluded_fraction:.3f} after")
         say(f"held-out photometric error (mean |L - warp(R, d)|, grey levels, {len(eval_idx)} pairs): "
             f"{before.l1_in_view:.2f} before -> {after.l1_in_view:.2f} after")
     why = ", interrupted" if result.interrupted else (", time budget reached" if result.step < result.total_steps else "")
     say(f"wrote {adapted} ({result.step} of {result.total_steps} steps{why}), report {out / 'report.md'}; "
         f"took {_fmt_time(total)} (extraction {_fmt_time(t_extract)}, training {_fmt_time(t_train)})")
     return 0
+
+
+def _num(v: float | None) -> str:
+    return "no pixel scored" if v is None else f"{v:.3f}"
 
 
 def report_markdown(r: dict[str, Any]) -> str:
@@ -470,14 +533,21 @@ def report_markdown(r: dict[str, Any]) -> str:
     lines.append(f"- time: extraction {ts['extract']} s{' (cache reused)' if r['cache_reused'] else ''}, "
                  f"training {ts['train']} s, total {ts['total']} s")
     lines.append(f"- adapted checkpoint: {r['checkpoint']}")
+    c = r.get("check") or {}
+    if c.get("verdict") == "worse":
+        lines.append(f"- **check: the adapted network is worse on the held-out pairs**; "
+                     + ("the output holds the starting weights (the adapted ones: "
+                        f"{c['adapted_weights']})" if c.get("kept_starting_weights") else "written anyway (--keep-worse)"))
+    elif c.get("verdict"):
+        lines.append(f"- check on the held-out pairs: {c['verdict']}")
     lines += ["", "## Extraction", ""] + [f"- {s}" for s in (r.get("extraction") or [])]
     if r.get("before") and r.get("after"):
         b, a = r["before"], r["after"]
         lines += ["", f"## Held-out photometric error ({b['pairs']} pairs)", "",
                   "| | before | after |", "|---|---|---|",
-                  f"| mean abs(L - warp(R, d)), in view, grey levels | {b['photometric_l1_in_view']:.3f} | {a['photometric_l1_in_view']:.3f} |",
-                  f"| same, non-occluded pixels | {b['photometric_l1_non_occluded']:.3f} | {a['photometric_l1_non_occluded']:.3f} |",
-                  f"| occluded fraction | {b['occluded_fraction']:.3f} | {a['occluded_fraction']:.3f} |",
+                  f"| mean abs(L - warp(R, d)), in view, grey levels | {_num(b['photometric_l1_in_view'])} | {_num(a['photometric_l1_in_view'])} |",
+                  f"| same, pixels passing the left-right check | {_num(b['photometric_l1_non_occluded'])} | {_num(a['photometric_l1_non_occluded'])} |",
+                  f"| fraction failing the left-right check | {b['occluded_fraction']:.3f} | {a['occluded_fraction']:.3f} |",
                   "", "![before/after](before_after.png)"]
     lines += ["", "## Loss", "", "![loss](loss_curve.png)", ""]
     return "\n".join(lines)

@@ -14,6 +14,8 @@ Layouts (``detect_layout`` finds which; ``open_folder`` reads it):
   ``scene1.row3.col3/col4 + truedisp.row3.col3.pgm`` (Tsukuba, x16).
 - ``sceneflow``: ``frames_cleanpass`` or ``frames_finalpass`` ``/.../left|right/*.png`` with
   ``disparity/.../left/*.pfm``.
+- ``pairs``: rectified pairs without ground truth, ``left/`` and ``right/`` image folders (PNG,
+  JPEG, ...), paired by file name: what a user without a bag adapts on.
 - ``synthetic``: ours (``save_synthetic_folder``): ``synthetic.json``, ``left/``, ``right/``
   (PNG), ``disp_left/``, ``disp_right/`` (PFM), ``occ_left/`` (PNG, 255 = occluded).
 
@@ -33,7 +35,8 @@ import numpy as np
 
 from cot_stereo_ros.fileio import atomic_write
 
-LAYOUTS = ("synthetic", "kitti2015", "kitti2012", "sceneflow", "middlebury")
+LAYOUTS = ("synthetic", "kitti2015", "kitti2012", "sceneflow", "middlebury", "pairs")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 
 
 class DatasetError(ValueError):
@@ -204,13 +207,19 @@ class FolderReader:
     def has_ground_truth(self) -> bool:
         return any(e.disp is not None for e in self.entries)
 
-    def __getitem__(self, i: int) -> StereoPair:
+    def images(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """The left and right images of pair ``i`` only (no ground truth is read)."""
         if not -len(self) <= i < len(self):
             raise IndexError(f"pair {i} out of range ({len(self)} pairs in {self.root})")
         e = self.entries[i]
         left, right = read_image(e.left), read_image(e.right)
         if left.shape != right.shape:
             raise DatasetError(f"{e.left.name} is {left.shape[1]}x{left.shape[0]} but {e.right.name} is {right.shape[1]}x{right.shape[0]}")
+        return left, right
+
+    def __getitem__(self, i: int) -> StereoPair:
+        left, right = self.images(i)
+        e = self.entries[i]
         disp = valid = occ = None
         if e.disp is not None:
             if e.kind == "kitti":
@@ -379,6 +388,13 @@ def _synthetic(root: Path) -> FolderReader:
     return FolderReader(root, "synthetic", entries, {"rig": meta.get("rig", {})})
 
 
+def _pairs(root: Path) -> FolderReader:
+    rights = {p.stem: p for p in (root / "right").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
+    entries = [_Entry(lp.stem, lp, rights[lp.stem]) for lp in sorted((root / "left").iterdir())
+               if lp.suffix.lower() in IMAGE_SUFFIXES and lp.stem in rights]
+    return FolderReader(root, "pairs", entries)
+
+
 def detect_layout(root: str | Path) -> str:
     """The layout of a dataset folder (one of LAYOUTS); DatasetError when none matches."""
     root = Path(root)
@@ -395,9 +411,11 @@ def detect_layout(root: str | Path) -> str:
         return "sceneflow"
     if _middlebury_scene(root) is not None or _middlebury_dirs(root):
         return "middlebury"
+    if (root / "left").is_dir() and (root / "right").is_dir():
+        return "pairs"
     raise DatasetError(
         f"{root}: no known stereo dataset layout (looked for synthetic.json, KITTI image_2/image_3 or "
-        "colored_0/colored_1, Scene Flow frames_cleanpass, Middlebury im0/im1 scene folders)"
+        "colored_0/colored_1, Scene Flow frames_cleanpass, Middlebury im0/im1 scene folders, left/ + right/)"
     )
 
 
@@ -415,6 +433,8 @@ def open_folder(root: str | Path, layout: str | None = None) -> FolderReader:
         return _sceneflow(root)
     if layout == "middlebury":
         return _middlebury(root)
+    if layout == "pairs":
+        return _pairs(root)
     raise DatasetError(f"unknown dataset layout {layout!r} (known: {', '.join(LAYOUTS)})")
 
 

@@ -50,6 +50,7 @@ class CoTeachConfig:
     l1: float = 0.1  # smoothness weight (README "Training" says how it was picked)
     l2: float = 0.01  # data-augmentation weight
     l3: float = 0.0  # occluded-pixel prior weight (not in the paper; needs batch["prior"]); 0: off
+    proxy: float = 0.0  # weight of smooth-L1 on confident SGBM matches (not in the paper; batch["proxy"]); 0: off
     alpha: float = 0.85
     smooth_normalize: bool = True
     smooth_order: int = 1  # 1: the paper's first-order L_sm; 2: second-order (zero on planes)
@@ -72,17 +73,23 @@ class CoTeachConfig:
 
         if out.occlusion not in OCCLUSION_METHODS:
             raise CoTeachError(f"occlusion must be one of {OCCLUSION_METHODS}, got {out.occlusion!r}")
-        if out.mode != "supervised" and not (out.photometric or out.smoothness or out.augmentation):
-            raise CoTeachError("at least one of photometric, smoothness, augmentation must be on")
+        if out.mode != "supervised" and not (out.photometric or out.smoothness or out.augmentation or out.proxy > 0):
+            raise CoTeachError("at least one of photometric, smoothness, augmentation, proxy must be on")
         if out.smooth_order not in (1, 2):
             raise CoTeachError(f"smooth_order must be 1 or 2, got {out.smooth_order!r}")
-        if out.l1 < 0 or out.l2 < 0 or out.l3 < 0 or not 0.0 <= out.alpha <= 1.0:
-            raise CoTeachError(f"need l1, l2, l3 >= 0 and alpha in [0, 1], got {out.l1}, {out.l2}, {out.l3}, {out.alpha}")
+        if min(out.l1, out.l2, out.l3, out.proxy) < 0 or not 0.0 <= out.alpha <= 1.0:
+            raise CoTeachError(f"need l1, l2, l3, proxy >= 0 and alpha in [0, 1], got {out.l1}, {out.l2}, {out.l3}, "
+                               f"{out.proxy}, {out.alpha}")
         return out
 
     @property
     def num_networks(self) -> int:
         return 2 if self.mode == "coteach" else 1
+
+    @property
+    def needs_occlusion(self) -> bool:
+        """Whether any loss term reads O or O~ (else the right-view pass is skipped)."""
+        return self.photometric or self.augmentation or self.l3 > 0
 
 
 @dataclass
@@ -109,6 +116,9 @@ def occlusion_maps(d_left: torch.Tensor, d_right: torch.Tensor, method: str) -> 
 def forward_outputs(net, left, right, params: augment.AugmentParams | None, aug_pair, cfg: CoTeachConfig) -> Outputs:
     """Line 4 for one network: D, O, D~, D~* and O~ from a single batched forward."""
     b = left.shape[0]
+    if not cfg.needs_occlusion:  # proxy labels (and L_sm) alone: no right view, no occlusion
+        D = net(left, right)
+        return Outputs(D, torch.zeros_like(D.detach()), None, None, None)
     lefts, rights = [left, right.flip(-1)], [right, left.flip(-1)]
     if params is not None:
         lefts.append(aug_pair[0])
@@ -131,15 +141,19 @@ def apply_threshold(O: torch.Tensor, R: float) -> torch.Tensor:
 
 
 def hybrid_loss(left, right, own: Outputs, O: torch.Tensor, O_t: torch.Tensor | None, cfg: CoTeachConfig,
-                prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                prior: torch.Tensor | None = None,
+                proxy: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """Lines 6-7: ``L_ph(I_l, I_r, D, O) + l1 L_sm(I_l, D) + l2 L_da(D~, D~*, O~)`` (O, O~ maybe the peer's),
-    plus ``l3 L_prior(D, prior, O)`` when ``cfg.l3`` > 0."""
+    plus ``l3 L_prior(D, prior, O)`` when ``cfg.l3`` > 0 and ``proxy * L_px(D, proxy labels)`` when
+    ``cfg.proxy`` > 0 (smooth L1 on the confident classical matches only)."""
     zero = own.D.new_zeros(())
     ph = losses.photometric_loss(left, right, own.D, O, cfg.alpha, cfg.mask_out_of_view) if cfg.photometric else zero
     sm = losses.smoothness_loss(left, own.D, cfg.smooth_normalize, cfg.smooth_order) if cfg.smoothness else zero
     da = losses.augmentation_loss(own.D_t, own.D_t_star, O_t) if cfg.augmentation else zero
     pr = losses.prior_loss(own.D, prior, O) if cfg.l3 > 0 else zero
-    return {"loss": ph + cfg.l1 * sm + cfg.l2 * da + cfg.l3 * pr, "ph": ph, "sm": sm, "da": da, "pr": pr}
+    px = losses.supervised_loss(own.D, proxy[0], proxy[1]) if cfg.proxy > 0 else zero
+    return {"loss": ph + cfg.l1 * sm + cfg.l2 * da + cfg.l3 * pr + cfg.proxy * px,
+            "ph": ph, "sm": sm, "da": da, "pr": pr, "px": px}
 
 
 def coteach_losses(
@@ -155,12 +169,16 @@ def coteach_losses(
     prior = batch.get("prior")
     if cfg.l3 > 0 and prior is None:
         raise CoTeachError("coteach.l3 > 0 needs a 'prior' disparity in the batch (the trainer adds it)")
+    proxy = (batch["proxy"], batch["proxy_valid"]) if cfg.proxy > 0 and "proxy" in batch else None
+    if cfg.proxy > 0 and proxy is None:
+        raise CoTeachError("coteach.proxy > 0 needs 'proxy' labels in the batch (the trainer adds them)")
     params = augment.sample(aug_cfg, (left.shape[0], *left.shape[-2:]), generator, left.device) if cfg.augmentation else None
     aug_pair = augment.transform_images(params, left, right) if params is not None else None
     out = [forward_outputs(net, left, right, params, aug_pair, cfg) for net in nets]  # line 4
     occ = [apply_threshold(o.O, R) if cfg.dynamic_threshold else o.O for o in out]  # line 5
     peer = [1, 0] if (cfg.swap and len(nets) == 2) else list(range(len(nets)))  # the swap
-    terms = [hybrid_loss(left, right, out[i], occ[peer[i]], out[peer[i]].O_t, cfg, prior) for i in range(len(nets))]  # 6-7
+    terms = [hybrid_loss(left, right, out[i], occ[peer[i]], out[peer[i]].O_t, cfg, prior, proxy)
+             for i in range(len(nets))]  # lines 6-7
     return terms, out, occ
 
 

@@ -77,7 +77,7 @@ class CropDataset(Dataset):
     Indexed by ``(index, seed)`` so the crop is reproducible from the sampler alone.
     """
 
-    KEYS = ("left", "right", "disp", "valid", "occ")
+    KEYS = ("left", "right", "disp", "valid", "occ", "proxy", "proxy_valid")
 
     def __init__(self, base: Dataset, crop: tuple[int, int] | None) -> None:
         self.base, self.crop = base, crop
@@ -388,6 +388,9 @@ def train(
             for opt, sd in zip(opts, state["opts"]):
                 opt.load_state_dict(sd)
         models = nets
+        start_net = None  # network A's starting weights, when the proxy labels' agreement test needs them
+        if ct.proxy > 0 and ct.mode != "supervised":
+            train_set, start_net = _with_proxy_labels(train_set, cfg.get("proxy"), models[0], state)
         prior_net = _prior_network(models[0], ct.l3 if ct.mode != "supervised" else 0.0, state)  # no L_ph there
         emas = _weight_averages(models, opt_cfg.get("ema"), state)
         saved = [e.module for e in emas] if emas else models  # what is validated and written out
@@ -429,6 +432,7 @@ def train(
                 "config": cfg, "nets": [m.state_dict() for m in models], "opts": [o.state_dict() for o in opts],
                 "emas": [e.state_dict() for e in emas] if emas else None,
                 "prior": prior_net.state_dict() if prior_net is not None else None,
+                "start_net": start_net,
                 "history": history, "elapsed": elapsed0 + time.monotonic() - t0,
             })
             _save_network_a(out_dir / "network_a.pt", saved[0], cfg, train_set, step, extra)
@@ -492,6 +496,25 @@ def train(
         if world > 1:
             dist.barrier()
     return TrainResult(out_dir / "network_a.pt", out_dir / "state.pt", step, total, interrupted, history, last_val, saved)
+
+
+def _with_proxy_labels(train_set: Dataset, proxy_cfg: Mapping[str, Any] | None, model: torch.nn.Module,
+                       state: Mapping[str, Any] | None) -> tuple[Dataset, dict | None]:
+    """``train_set`` with SGBM proxy labels (``coteach.proxy``), and the state dict of the network the
+    ``agree_network`` test compares with (None when off): network A as the run starts (on resume, the
+    saved one, so the labels stay the same)."""
+    from cot_stereo_ros.proxy import ProxyConfig, ProxyLabelDataset, network_reference
+
+    try:
+        pcfg = ProxyConfig.from_dict(proxy_cfg)
+    except ValueError as exc:
+        raise TrainError(str(exc)) from None
+    if pcfg.agree_network is None:
+        return ProxyLabelDataset(train_set, pcfg), None
+    start = copy.deepcopy(model)
+    if state is not None and state.get("start_net") is not None:
+        start.load_state_dict(state["start_net"])
+    return ProxyLabelDataset(train_set, pcfg, network_reference(start)), start.state_dict()
 
 
 def _weight_averages(models: Sequence[torch.nn.Module], decay: Any, state: Mapping[str, Any] | None) -> list[Any]:

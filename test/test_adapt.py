@@ -1,0 +1,179 @@
+"""Adaptation pieces beyond the bag path: proxy labels (confident SGBM matches) and their loss,
+folders of rectified pairs as train_from_bag input, and the rule that a worse network is never
+shipped silently."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cot_stereo_ros import train_from_bag
+from cot_stereo_ros.data.readers import open_folder, write_image
+from cot_stereo_ros.proxy import ProxyConfig, ProxyError, ProxyLabelDataset, proxy_labels
+
+FAST = ["--steps", "2", "--batch-size", "2", "--crop", "32", "64", "--no-progress", "--device", "cpu",
+        "--val-fraction", "0.34"]
+
+
+@pytest.fixture(scope="module")
+def street():
+    from cot_stereo_ros.data.synthetic import render_pair
+
+    return render_pair(11, {"render_scale": 0.5})
+
+
+def test_confident_proxy_pixels_agree_with_the_truth(street):
+    """SGBM's own tests alone: few gross errors; within 1 px for >= 95 % needs the network agreement
+    test (below): the synthetic cameras' noise and blur cost SGBM sub-pixel accuracy."""
+    d, ok = proxy_labels(street.left, street.right)
+    truth_ok = ok & street.valid & ~street.occ_left
+    assert truth_ok.mean() > 0.1  # a useful share of the image is labelled (sky and occlusions have no truth)
+    err = np.abs(d - street.disp_left)[truth_ok]
+    assert (err <= 1.0).mean() >= 0.85 and (err > 3.0).mean() <= 0.05
+    raw = np.asarray(__import__("cot_stereo_ros.baselines", fromlist=["x"]).sgbm_disparity(street.left, street.right))
+    raw_err = np.abs(raw - street.disp_left)[np.isfinite(raw) & street.valid & ~street.occ_left]
+    assert (err > 3.0).mean() < (raw_err > 3.0).mean()  # the tests reject more bad matches than good ones
+    assert np.all(d[~ok] == 0)
+
+
+def test_stricter_tests_keep_fewer_pixels(street):
+    loose = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"uniqueness": 5, "lr_tolerance": 0}))[1]
+    strict = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"uniqueness": 25, "lr_tolerance": 0.5}))[1]
+    assert strict.sum() < loose.sum()
+
+
+def test_proxy_config_rejects_bad_values():
+    with pytest.raises(ProxyError, match="unknown proxy key"):
+        ProxyConfig.from_dict({"uniquness": 10})
+    with pytest.raises(ProxyError, match="odd block_size"):
+        ProxyConfig.from_dict({"block_size": 4})
+    with pytest.raises(ProxyError, match="uint8"):
+        proxy_labels(np.zeros((8, 8, 3), np.float32), np.zeros((8, 8, 3), np.float32))
+
+
+def test_proxy_loss_has_no_gradient_on_rejected_pixels():
+    from cot_stereo_ros.training import coteach
+
+    cfg = coteach.CoTeachConfig.from_dict({"mode": "single", "photometric": False, "smoothness": False,
+                                           "augmentation": False, "proxy": 1.0})
+    D = torch.full((1, 1, 4, 6), 5.0, requires_grad=True)
+    target = torch.full((1, 1, 4, 6), 7.0)
+    keep = torch.zeros((1, 1, 4, 6), dtype=torch.bool)
+    keep[..., :2, :3] = True
+    target[~keep] = 1000.0  # a wild label where the test failed must not matter
+    out = coteach.Outputs(D, torch.zeros_like(D), None, None, None)
+    terms = coteach.hybrid_loss(torch.rand(1, 3, 4, 6), torch.rand(1, 3, 4, 6), out, out.O, None, cfg,
+                                proxy=(target, keep))
+    terms["loss"].backward()
+    assert torch.all(D.grad[~keep] == 0) and torch.all(D.grad[keep] < 0)
+    assert terms["px"].item() == pytest.approx(1.5)  # smooth-L1 of a 2 px error
+
+
+def test_proxy_dataset_adds_labels_once(street):
+    from cot_stereo_ros.data.datasets import sample_dict
+
+    class One(torch.utils.data.Dataset):
+        calls = 0
+
+        def __len__(self):
+            return 1
+
+        def __getitem__(self, i):
+            One.calls += 1
+            return sample_dict(street.left, street.right)
+
+    ds = ProxyLabelDataset(One())
+    a, b = ds[0], ds[0]
+    assert a["proxy"].shape == (1, *street.left.shape[:2]) and a["proxy_valid"].dtype == torch.bool
+    assert torch.equal(a["proxy"], b["proxy"]) and a["proxy_valid"].any()
+
+
+@pytest.fixture(scope="module")
+def pair_folder(tmp_path_factory):
+    """Six small rectified pairs as left/ + right/ PNGs (a user's folder, no ground truth)."""
+    from cot_stereo_ros.data.synthetic import render_pair
+
+    root = tmp_path_factory.mktemp("pairs") / "rig"
+    for i in range(6):
+        s = render_pair(100 + i, {"render_scale": 0.12})
+        write_image(root / "left" / f"{i:03d}.png", s.left)
+        write_image(root / "right" / f"{i:03d}.png", s.right)
+    return root
+
+
+def test_pairs_layout_reads_images_only(pair_folder):
+    reader = open_folder(pair_folder)
+    assert reader.layout == "pairs" and len(reader) == 6 and not reader.has_ground_truth
+    left, right = reader.images(0)
+    assert left.shape == right.shape and left.dtype == np.uint8
+
+
+def test_train_from_bag_takes_a_folder_of_pairs(pair_folder, tmp_path, capsys):
+    out = tmp_path / "o"
+    rc = train_from_bag.cli([str(pair_folder), "--out", str(out), "--init", "scratch", *FAST,
+                             "--set", "train.coteach.proxy=1.0"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    report = json.loads((out / "report.json").read_text())
+    assert report["pairs"] == {"total": 6, "train": 4, "held_out": 2, "evaluated": 2}
+    assert report["check"]["verdict"] in ("better", "worse") and (out / "adapted.pt").is_file()
+
+
+@pytest.mark.parametrize("case,match", [
+    ("left_only", "neither a bag folder"),
+    ("mixed", "not both"),
+    ("missing", "no such file"),
+])
+def test_bad_folder_inputs_one_line(case, match, pair_folder, tmp_path, capsys):
+    if case == "left_only":
+        (tmp_path / "x" / "left").mkdir(parents=True)
+        write_image(tmp_path / "x" / "left" / "a.png", np.zeros((8, 8, 3), np.uint8))
+        args = [str(tmp_path / "x")]
+    elif case == "mixed":
+        bag = tmp_path / "d.bag"
+        bag.write_bytes(b"#ROSBAG V2.0\n")
+        args = [str(pair_folder), str(bag)]
+    else:
+        args = [str(tmp_path / "nothing")]
+    rc = train_from_bag.cli([*args, "--out", str(tmp_path / "o"), *FAST])
+    err = capsys.readouterr().err
+    lines = [line for line in err.strip().splitlines() if line.startswith("error:")]
+    assert rc == 2 and len(lines) == 1 and match in lines[0], err
+    assert not (tmp_path / "o" / "adapted.pt").exists()
+
+
+def test_a_worse_adaptation_keeps_the_starting_weights(pair_folder, tmp_path, capsys):
+    from cot_stereo_ros.models.checkpoint import default_checkpoint_path
+
+    out = tmp_path / "o"
+    argv = [str(pair_folder), "--out", str(out), "--init", "default", *FAST, "--steps", "3",
+            "--set", "train.optim.lr=1.0", "--set", "train.optim.ema=null"]  # a destroyed learning rate
+    assert train_from_bag.cli(argv) == 0
+    text = capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    after = report["after"]["photometric_l1_in_view"]  # None: the destroyed network left no pixel to score
+    assert after is None or after > report["before"]["photometric_l1_in_view"]
+    assert report["check"] == {"verdict": "worse", "tolerance": 0.0, "kept_starting_weights": True,
+                               "adapted_weights": str(out / "train" / "network_a.pt")}
+    assert (out / "adapted.pt").read_bytes() == Path(default_checkpoint_path()).read_bytes()
+    assert "WARNING: the adapted network is worse" in text and "STARTING weights" in text
+    assert "worse on the held-out pairs" in (out / "report.md").read_text()
+    assert train_from_bag.cli(argv + ["--out", str(tmp_path / "forced"), "--keep-worse"]) == 0
+    assert (tmp_path / "forced" / "adapted.pt").read_bytes() != Path(default_checkpoint_path()).read_bytes()
+
+
+def test_network_agreement_removes_gross_errors(street):
+    from cot_stereo_ros.engine import StereoEngine
+
+    engine = StereoEngine(occlusion="none")
+    cfg = ProxyConfig.from_dict({"uniqueness": 25, "lr_tolerance": 0.5, "agree_network": 1.0})
+    d, ok = proxy_labels(street.left, street.right, cfg, lambda a, b: engine.infer(a, b).disparity)
+    plain = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"uniqueness": 25, "lr_tolerance": 0.5}))[1]
+    assert ok.sum() < plain.sum() and not (ok & ~plain).any()
+    m = ok & street.valid & ~street.occ_left
+    assert (np.abs(d - street.disp_left)[m] <= 1.0).mean() >= 0.95
+    with pytest.raises(ProxyError, match="no reference network"):
+        proxy_labels(street.left, street.right, cfg)
