@@ -328,6 +328,19 @@ def test_stamps_jumping_backwards_reset_sync(harness):
     assert h.node.statistics()["sync_resets"] == 1
 
 
+def test_a_looping_drive_keeps_its_calibration(harness):
+    """camera_info and images both jump back at each loop: every frame keeps f, t and its depth."""
+    h = harness(listen=("disparity", "depth"))
+    stamps = [10, 11, 12, 1, 2, 3, 1, 2]  # two loops of a replayed bag
+    for n, t in enumerate(stamps, 1):
+        h.publish(t * SEC, *textured_pair())
+        wait_for(lambda: h.count() == n and h.count("depth") == n, 10, f"frame {n} (stamp {t} s) with depth")
+    for d in h.received["disparity"]:
+        assert d.f == pytest.approx(F) and d.t == pytest.approx(B)
+    stats = h.node.statistics()
+    assert stats["sync_resets"] == 2 and stats.get("no_camera_info", 0) == 0
+
+
 # --- latest wins ---------------------------------------------------------------------------------
 def test_latest_wins_under_a_slow_model(harness):
     engine = FakeEngine(delay=0.15)

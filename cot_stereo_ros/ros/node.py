@@ -330,9 +330,8 @@ class DisparityNode(Node):
             resets = self._sync.stats.resets
             done = self._sync.add(side, stamp_to_ns(msg.header.stamp), msg)
             if self._sync.stats.resets != resets:
-                with self._info_lock:
-                    for q in self._info.values():
-                        q.clear()
+                # camera_info keeps its cache: its own callback drops stamps that went backwards, and
+                # the new loop's info has usually arrived already (clearing it lost the calibration)
                 self._rig_cache = None
                 self._warn("stamp_jump", f"{side} image stamp jumped backwards (bag loop?): synchroniser reset")
             for matched in done:
