@@ -7,12 +7,24 @@ from the environment (disk full, permissions). Anything else is a bug and keeps 
 from __future__ import annotations
 
 import errno
-import functools
 import sys
 from typing import Callable, Sequence
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
+MAX_ERROR_CHARS = 300  # an error line stays one readable line, whatever the input held
+
+
+def printable_line(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """``text`` as one printable line of at most ``limit`` characters: control characters and
+    undecodable bytes escaped, newlines joined, the middle elided when too long."""
+    flat = " ".join(text.split())
+    safe = "".join(c if c.isprintable() else repr(c)[1:-1] for c in flat)
+    if len(safe) <= limit:
+        return safe
+    tail = 30
+    elided = f" [... {len(safe)} characters in all ...] "
+    return safe[: limit - tail - len(elided)] + elided + safe[-tail:]
 
 
 def is_user_error(exc: BaseException) -> bool:
@@ -30,7 +42,7 @@ def one_line(exc: BaseException) -> str:
     else:
         text = str(exc)
     text = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
-    return text
+    return printable_line(text)
 
 
 def run_cli(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
@@ -45,13 +57,3 @@ def run_cli(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | N
             raise
         print(f"error: {one_line(exc)}", file=sys.stderr)
         return EXIT_USER_ERROR
-
-
-def cli_entry(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str] | None], int]:
-    """Decorator form of :func:`run_cli`."""
-
-    @functools.wraps(main)
-    def wrapper(argv: Sequence[str] | None = None) -> int:
-        return run_cli(main, argv)
-
-    return wrapper

@@ -401,7 +401,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cot_stereo_ros.data.bag_dataset import BagPairDataset, split_indices
     from cot_stereo_ros.data.bags import resolve_bag_paths
     from cot_stereo_ros.data.cache import build_cache
-    from cot_stereo_ros.fileio import atomic_write
+    from cot_stereo_ros.fileio import atomic_write, remove_stale_temporaries
 
     cfg = load_settings(args)
     folders = pair_folders(args.bags)
@@ -435,6 +435,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"size {cache.info.get('image_size')}; extraction {'reused' if reused else _fmt_time(t_extract)}")
 
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out)
     init_ckpt = init
     if init_ckpt is None:  # the "before" of a scratch run: network A as the trainer will build it
         import torch

@@ -46,3 +46,73 @@ def test_warp_recovers_left_from_shifted_right():
     assert torch.allclose(warped[..., 4:], left[..., 4:], atol=1e-5)
     half = warp_right_to_left(right, torch.full((1, 1, 8, 32), 4.5))
     assert torch.allclose(half[..., 5:-1], 0.5 * (left[..., 4:-2] + left[..., 5:-1]), atol=1e-5)
+
+
+def test_atomic_write_gives_the_umask_mode(tmp_path):
+    import os
+
+    from cot_stereo_ros.fileio import current_umask
+
+    before = os.umask(0o022)
+    try:
+        assert current_umask() == 0o022
+        with atomic_write(tmp_path / "shared.pt") as f:
+            f.write(b"x")
+        os.umask(0o077)
+        with atomic_write(tmp_path / "private.pt") as f:
+            f.write(b"x")
+    finally:
+        os.umask(before)
+    assert (tmp_path / "shared.pt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "private.pt").stat().st_mode & 0o777 == 0o600
+
+
+def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from cot_stereo_ros.fileio import OLD_TEMP_AGE_S, remove_stale_temporaries
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)
+    stale = tmp_path / f".state.pt.{dead_pid}.abc123xy.tmp"
+    live = tmp_path / f".state.pt.{os.getppid()}.abc123xy.tmp"  # a live process may still be writing it
+    old = tmp_path / ".network_a.pt.k2j4h5g6.tmp"  # the naming before the pid, an hour old
+    young = tmp_path / ".metrics.csv.q1w2e3r4.tmp"
+    keep = tmp_path / "notes.tmp"
+    for p in (stale, live, old, young, keep):
+        p.write_bytes(b"partial")
+    os.utime(old, (0, os.path.getmtime(old) - OLD_TEMP_AGE_S - 10))
+    assert sorted(remove_stale_temporaries(tmp_path)) == sorted([stale, old])
+    assert live.exists() and young.exists() and keep.exists()
+
+
+def test_trainer_start_clears_a_killed_writers_temporary(tmp_path):
+    """kill -9 during a checkpoint write leaves .state.pt.PID.XXXX.tmp: the next run in that folder removes it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = ("import sys, time; from cot_stereo_ros.fileio import atomic_write\n"
+            "with atomic_write(sys.argv[1]) as f:\n    f.write(b'half'); f.flush(); print('writing', flush=True); time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "state.pt")], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "writing"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    assert len(list(tmp_path.glob(".state.pt.*.tmp"))) == 1
+    from cot_stereo_ros.fileio import remove_stale_temporaries
+
+    time.sleep(0.05)
+    remove_stale_temporaries(tmp_path)  # what trainer.train and train_from_bag do on start
+    assert not list(tmp_path.glob("*.tmp")) and not (tmp_path / "state.pt").exists()
+
+
+def test_error_lines_are_capped_and_printable():
+    from cot_stereo_ros.cli_common import MAX_ERROR_CHARS, one_line
+
+    exc = ValueError("metadata.yaml: bad YAML: " + "\x00\x07garbage\x1b[31m" * 2000)
+    line = one_line(exc)
+    assert len(line) <= MAX_ERROR_CHARS and line.isprintable() and line.startswith("metadata.yaml: bad YAML")
+    assert one_line(ValueError("short\nsecond line")) == "short"

@@ -41,7 +41,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
-from ..fileio import atomic_write
+from ..fileio import atomic_write, remove_stale_temporaries
 from . import augment as aug
 from .coteach import CoTeachConfig, coteach_step
 from .schedule import learning_rate, occlusion_threshold
@@ -343,6 +343,7 @@ def train(
     saved config except for the entries in ``RESUME_MUTABLE`` (budget, logging, checkpoints, ...).
     """
     out_dir = Path(out_dir)
+    remove_stale_temporaries(out_dir)  # left by a run killed mid-write (kill -9)
     state = None
     if resume:
         state = load_state(out_dir / "state.pt")
