@@ -33,6 +33,8 @@ disparity_node:
       mask_disparity: false   # also invalidate occluded pixels in disparity, depth and points2
     point_cloud:
       rgb: true               # add the left image's colour to points2
+    # --- input limits (runtime) ---
+    max_pixels: 4000000       # skip frames larger than this (width x height; 4 MP covers automotive cameras); 0 = no limit
     # --- observability ---
     diagnostics_period: 1.0   # seconds between /diagnostics messages (read-only)
     warn_throttle_seconds: 5.0

@@ -143,7 +143,9 @@ def decode_image(msg: Any, to_rgb8: bool = True) -> np.ndarray:
 
 def _native_to_rgb8(arr: np.ndarray, encoding: str, info: _Enc) -> np.ndarray:
     if info.layout == "float":
-        raise CodecError(f"{encoding} holds values, not an image; decode it with to_rgb8=False")
+        raise CodecError(f"{encoding} holds measurements (depth, disparity), not a camera image: the stereo inputs "
+                         "must be camera images (rgb8, bgr8, mono8, mono16, bayer_*, yuv422, ...); check the topic "
+                         "remapping (from Python, decode_image(msg, to_rgb8=False) returns the values)")
     if info.layout == "bayer":
         rgb = cv2.cvtColor(np.ascontiguousarray(arr), _BAYER_TO_RGB[encoding[6:10]])
     elif info.layout == "mono":

@@ -214,6 +214,14 @@ class _OnnxRunner:
         return torch.from_numpy(out[:, :, :h, :w].copy())
 
 
+def _image_tensor(batch: np.ndarray) -> torch.Tensor:
+    """NxHxWx3 uint8 -> Nx3xHxW float in [0, 1]. Read-only arrays (decoded straight from a message
+    buffer) are copied as uint8 first: torch warns about sharing memory it cannot write."""
+    a = np.ascontiguousarray(batch)
+    t = torch.from_numpy(a) if a.flags.writeable else torch.tensor(a)
+    return t.permute(0, 3, 1, 2).float().div_(255.0)
+
+
 class StereoEngine:
     """Rectified stereo pair (uint8 RGB numpy) -> :class:`StereoOutput`.
 
@@ -333,8 +341,7 @@ class StereoEngine:
         if self.scale < 1.0:  # area-averaged resize of the uint8 images (OpenCV: 3-5x cheaper than torch's antialias)
             hs, ws = max(1, round(h * self.scale)), max(1, round(w * self.scale))
             lnp, rnp = _resize_batch(lnp, ws, hs, cv2.INTER_AREA), _resize_batch(rnp, ws, hs, cv2.INTER_AREA)
-        to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(0, 3, 1, 2).float().div_(255.0)  # noqa: E731
-        lt, rt = to_t(lnp), to_t(rnp)
+        lt, rt = _image_tensor(lnp), _image_tensor(rnp)
         with self._lock, torch.inference_mode():
             occ = None
             if two_views:  # right view = flip(net(flip(R), flip(L))), batched with the left pass

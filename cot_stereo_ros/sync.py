@@ -14,12 +14,18 @@ This module is pure Python (no rclpy), so its logic is unit-tested without a ROS
   older than ``t`` are dropped as stale). Each channel queue holds at most ``queue_size``
   messages (the oldest is dropped on overflow). A stamp earlier than the newest one already seen
   on the same channel (a bag looping, a simulator restart) resets all state.
+- Every message given up (overflow, unmatched, stale) is also classified by what the other
+  channel received near its stamp (:attr:`SyncStats.why`): ``partner_missing`` (nothing within
+  half a frame period: the partner was lost before it reached us, e.g. in transport),
+  ``stamp_mismatch`` (a partner within half a period but outside the tolerance: the stamps
+  differ, use approximate sync) or ``partner_late`` (the partner had been given up already).
 - :class:`LatestSlot` is a one-element mailbox between the executor thread and the inference
   worker: ``put`` never blocks and replaces a pending, not yet started item (counted as dropped),
   so latency never grows under load.
 """
 from __future__ import annotations
 
+import collections
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Generic, Hashable, Sequence, TypeVar
@@ -27,6 +33,8 @@ from typing import Any, Generic, Hashable, Sequence, TypeVar
 T = TypeVar("T")
 
 MODES = ("exact", "approximate")
+WHY = ("partner_missing", "stamp_mismatch", "partner_late")
+HISTORY = 64  # stamps remembered per channel, for telling why a message found no partner
 
 
 class SyncConfigError(ValueError):
@@ -44,6 +52,8 @@ class SyncStats:
     dropped_stale: int = 0  # arrived older than the last emitted set
     dropped_duplicate: int = 0  # a second message with a stamp already queued on that channel
     resets: int = 0  # stamp jumped backwards
+    why: collections.Counter = field(default_factory=collections.Counter)  # reason -> messages (module doc)
+    worst_offset_ns: int = 0  # largest stamp offset of a stamp_mismatch
 
     @property
     def dropped(self) -> int:
@@ -55,6 +65,7 @@ class SyncStats:
         out.update(matched=self.matched, dropped=self.dropped, dropped_overflow=self.dropped_overflow,
                    dropped_unmatched=self.dropped_unmatched, dropped_stale=self.dropped_stale,
                    dropped_duplicate=self.dropped_duplicate, resets=self.resets)
+        out.update({f"why_{k}": self.why[k] for k in WHY})
         return out
 
 
@@ -104,6 +115,7 @@ class StereoSynchronizer:
         self._queues: dict[Hashable, dict[int, Any]] = {c: {} for c in self.channels}
         self._newest: dict[Hashable, int | None] = {c: None for c in self.channels}
         self._last_emitted: int | None = None
+        self._seen: dict[Hashable, collections.deque] = {c: collections.deque(maxlen=HISTORY) for c in self.channels}
 
     # -- configuration -------------------------------------------------------------------------
     def configure(self, mode: str | None = None, tolerance: float | None = None,
@@ -144,9 +156,11 @@ class StereoSynchronizer:
             if newest is not None and stamp_ns < newest:
                 self._reset_locked()
                 self.stats.resets += 1
+            self._seen[channel].append(stamp_ns)
             if self._last_emitted is not None and stamp_ns <= self._last_emitted:
                 # Not newer than a set already emitted: sets never cross, so it can never match.
                 self.stats.dropped_stale += 1
+                self._classify(channel, stamp_ns)
                 self._newest[channel] = stamp_ns if newest is None else max(newest, stamp_ns)
                 return []
             queue = self._queues[channel]
@@ -163,13 +177,41 @@ class StereoSynchronizer:
         for c in self.channels:
             self._queues[c].clear()
             self._newest[c] = None
+            self._seen[c].clear()
         self._last_emitted = None
+
+    def _period_ns(self, channel: Hashable) -> int | None:
+        seen = sorted(set(self._seen[channel]))
+        steps = [b - a for a, b in zip(seen, seen[1:]) if b > a]
+        return sorted(steps)[len(steps) // 2] if steps else None
+
+    def _classify(self, channel: Hashable, stamp_ns: int) -> None:
+        """Count why the message ``(channel, stamp_ns)`` is given up (see the module doc)."""
+        periods = [p for p in (self._period_ns(c) for c in self.channels) if p]
+        half = min(periods) // 2 if periods else None
+        tol = self.tolerance_ns
+        reason = "partner_missing"
+        for other in self.channels:
+            if other == channel or not self._seen[other]:
+                continue
+            offset = min(abs(s - stamp_ns) for s in self._seen[other])
+            if offset <= tol:
+                reason = "partner_late"
+            elif half is not None and offset < half:
+                reason = "stamp_mismatch"
+                self.stats.worst_offset_ns = max(self.stats.worst_offset_ns, offset)
+            else:
+                reason = "partner_missing"
+                break
+        self.stats.why[reason] += 1
 
     def _trim(self, channel: Hashable) -> None:
         queue = self._queues[channel]
         while len(queue) > self.queue_size:
-            del queue[min(queue)]
+            oldest = min(queue)
+            del queue[oldest]
             self.stats.dropped_overflow += 1
+            self._classify(channel, oldest)
 
     def _match(self, channel: Hashable, stamp_ns: int) -> MatchedSet | None:
         tol = self.tolerance_ns
@@ -197,6 +239,7 @@ class StereoSynchronizer:
             for s in [s for s in queue if s <= newest_in_set]:
                 del queue[s]
                 self.stats.dropped_unmatched += 1
+                self._classify(c, s)
         self._last_emitted = newest_in_set
         self.stats.matched += 1
         ref = self.channels[0]

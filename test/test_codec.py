@@ -145,7 +145,7 @@ def test_bad_images_one_line_errors(fields, match):
 
 
 def test_float_image_is_not_rgb():
-    with pytest.raises(CodecError, match="to_rgb8=False"):
+    with pytest.raises(CodecError, match="not a camera image.*check the topic remapping"):
         decode_image(msg(**encode_image(np.zeros((2, 2), np.float32), "32FC1")))
 
 

@@ -242,3 +242,17 @@ def test_bf16_keeps_the_shipped_networks_disparity():
     epe32 = disparity_metrics(d32, s.disp_left)["epe_all"]
     epe16 = disparity_metrics(d16, s.disp_left)["epe_all"]
     assert epe16 < epe32 + 0.05
+
+
+def test_read_only_images_infer_without_a_warning(fast_model):
+    """Images decoded straight from a message buffer are read-only (infer_bag on raw bags)."""
+    import warnings
+
+    left = np.random.default_rng(0).integers(0, 255, (32, 64, 3), np.uint8)
+    right = np.roll(left, -3, axis=1)
+    left.flags.writeable = right.flags.writeable = False
+    engine = StereoEngine(fast_model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = engine.infer(left, right)
+    assert out.disparity.shape == (32, 64)

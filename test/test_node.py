@@ -280,6 +280,13 @@ def test_bad_startup_parameter_is_one_clear_error(ros_context, name, value, word
         DisparityNode(engine=FakeEngine(), context=ros_context, parameter_overrides=[Parameter(name, value=value)])
 
 
+def test_unknown_startup_parameters_are_named(harness):
+    h = harness(cli_args=["--ros-args", "-p", "scael:=0.5", "-p", "approximate_sync:=true",
+                          "-p", "qos_overrides./left/image_rect.subscription.depth:=3"])
+    assert h.node.unknown_overrides() == ["scael"]
+    assert h.node.get_parameter("approximate_sync").value is True
+
+
 def test_missing_checkpoint_is_one_clear_error(ros_context, tmp_path):
     pytest.importorskip("cot_stereo_ros.engine")
     with pytest.raises(NodeConfigError, match="cannot load the model: .*nope.pt"):
@@ -315,6 +322,33 @@ def test_exact_sync_drops_strays_then_approximate_at_runtime(harness):
     h.publish(5 * SEC, left, right)
     wait_for(lambda: h.count() == 3, 10, "the next pair")
     assert [m.header.stamp.sec for m in h.received["disparity"]] == [2, 3, 5]
+
+
+def test_lost_images_and_other_stamps_are_told_apart_in_the_log(harness):
+    h = harness(listen=("disparity",), params={"warn_throttle_seconds": 0.0})
+    logged: list[tuple[str, str]] = []
+    h.node._warn = lambda kind, text, error=False: logged.append((kind, text))
+    period = SEC // 30
+    left, right = textured_pair()
+
+    def send(side, stamp, img):  # paced: the node's best-effort queue (depth 5) must not overflow in a burst
+        h.pub[side].publish(image_msg(encode_image(img, "rgb8"), make_header(stamp)))
+        time.sleep(0.03)
+
+    for i in range(12):  # every other right image is lost on the way
+        send("left", 10 * SEC + i * period, left)
+        if i % 2 == 0:
+            send("right", 10 * SEC + i * period, right)
+    wait_for(lambda: h.node.statistics()["sync_why_partner_missing"] >= 5, 10, "lost partners counted")
+    missing = [t for k, t in logged if k == "partner_missing"]
+    assert missing and "never arrived" in missing[-1] and "reliability:=reliable" in missing[-1]
+    assert "fastdds_large_images.xml" in missing[-1] and not any(k == "stamp_mismatch" for k, _ in logged)
+    for i in range(12):  # the right camera stamps 3 ms late: every partner arrives, with another stamp
+        send("left", 20 * SEC + i * period, left)
+        send("right", 20 * SEC + i * period + 3_000_000, right)
+    wait_for(lambda: h.node.statistics()["sync_why_stamp_mismatch"] >= 10, 10, "stamp mismatches counted")
+    mismatch = [t for k, t in logged if k == "stamp_mismatch"]
+    assert mismatch and "approximate_sync:=true" in mismatch[-1] and "3.0 ms" in mismatch[-1]
 
 
 def test_stamps_jumping_backwards_reset_sync(harness):
@@ -411,6 +445,17 @@ def test_every_bad_input_is_skipped_and_the_node_keeps_serving(harness):
     stats = h.node.statistics()
     assert stats["bad_input"] == 3 and stats["failed"] == 1
     assert h.received["depth"][-1].header.stamp.sec == 13
+
+
+def test_frames_over_max_pixels_are_skipped_not_run(harness):
+    engine = FakeEngine()
+    h = harness(engine, listen=("disparity",), params={"max_pixels": H * W - 1})
+    h.publish(1 * SEC, *textured_pair())
+    wait_for(lambda: h.node.statistics().get("bad_input", 0) == 1, 10, "the oversized frame skipped")
+    assert engine.calls == [] and h.count() == 0
+    assert h.node.set_parameters([Parameter("max_pixels", value=0)])[0].successful  # 0 = no limit
+    h.publish(2 * SEC, *textured_pair())
+    wait_for(lambda: h.count() == 1, 10, "the frame once the limit is lifted")
 
 
 def test_missing_camera_info_still_publishes_disparity(harness):

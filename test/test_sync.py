@@ -147,3 +147,23 @@ def test_latest_slot_put_never_blocks_and_close_wakes_consumer():
     slot.close()
     consumer.join(timeout=5)
     assert not consumer.is_alive() and got == [None]
+
+
+def test_unmatched_images_say_why():
+    """Lost partners (transport) and partners with other stamps are told apart (30 Hz, exact sync)."""
+    period = 33_333_333
+    lost = StereoSynchronizer(("left", "right"), "exact", 0.0, 3)
+    for i in range(40):
+        lost.add("left", i * period, i)
+        if i % 2 == 0:  # half the right images never arrive
+            lost.add("right", i * period, i)
+    assert lost.stats.matched == 20
+    assert lost.stats.why["partner_missing"] >= 18 and lost.stats.why["stamp_mismatch"] == 0
+    offset = StereoSynchronizer(("left", "right"), "exact", 0.0, 3)
+    for i in range(40):
+        offset.add("left", i * period, i)
+        offset.add("right", i * period + 5_000_000, i)  # the right camera stamps 5 ms later
+    assert offset.stats.matched == 0
+    assert offset.stats.why["stamp_mismatch"] >= 70 and offset.stats.why["partner_missing"] <= 2
+    assert offset.stats.worst_offset_ns == 5_000_000
+    assert offset.stats.as_dict()["why_stamp_mismatch"] == offset.stats.why["stamp_mismatch"]

@@ -53,6 +53,7 @@ from cot_stereo_ros.sync import LatestSlot, MatchedSet, StereoSynchronizer, stam
 NODE_NAME = "disparity_node"
 CONFIG_FILE = "disparity_node.yaml"
 CAMERA_INFO_GRACE_S = 0.1  # how long the worker waits for the camera_info of a pair's stamp
+FASTDDS_PROFILE = "fastdds_large_images.xml"  # shipped in config/: shared memory + large buffers
 
 
 class NodeConfigError(ValueError):
@@ -104,6 +105,8 @@ PARAMS: dict[str, _Spec] = {
                                  range=(0.0, 1.0)),
     "occlusion.mask_disparity": _Spec("also mark occluded pixels invalid in disparity, depth and points2"),
     "point_cloud.rgb": _Spec("add the left image's colour to points2"),
+    "max_pixels": _Spec("frames larger than this many pixels (width x height) are skipped with a warning: a "
+                        "multi-megapixel pair would take GBs and seconds; 0 = no limit", range=(0, 1_000_000_000)),
     "diagnostics_period": _Spec("seconds between /diagnostics messages", True, range=(0.1, 60.0)),
     "warn_throttle_seconds": _Spec("at most one warning of a kind per this many seconds", range=(0.0, 3600.0)),
 }
@@ -219,6 +222,7 @@ class DisparityNode(Node):
         self._worker: threading.Thread | None = None
         self._last_warn: dict[str, float] = {}
         self._info_misses = 0  # consecutive pairs without a camera_info of the same stamp
+        self._why_reported: dict[str, int] = {}  # unmatched-image reasons already warned about
 
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -227,6 +231,7 @@ class DisparityNode(Node):
                 self.declare_parameter(name, default, _descriptor(name, PARAMS[name], default))
             except Exception as exc:  # InvalidParameterValueException, type mismatch of an override
                 raise NodeConfigError(f"parameter {name}: {exc}".splitlines()[0]) from None
+        self._warn_unknown_overrides()
         p = self._param
         self._sync = StereoSynchronizer(("left", "right"), "approximate" if p("approximate_sync") else "exact",
                                         p("approximate_sync_tolerance_seconds"), p("queue_size"))
@@ -264,6 +269,17 @@ class DisparityNode(Node):
         self.get_logger().info(self.summary())
 
     # --- parameters ----------------------------------------------------------------------------
+    def unknown_overrides(self) -> list[str]:
+        """Start-up overrides (``-p name:=value``, a params file) that name no parameter of this node."""
+        known = set(PARAMS) | {"use_sim_time", "start_type_description_service"}
+        return sorted(n for n in self._parameter_overrides if n not in known and not n.startswith("qos_overrides."))
+
+    def _warn_unknown_overrides(self) -> None:
+        unknown = self.unknown_overrides()
+        if unknown:
+            self.get_logger().warning(f"ignoring unknown parameter(s) {', '.join(unknown)}: disparity_node has no such "
+                                      "parameter (typo? `ros2 param list /disparity_node` shows them all)")
+
     def _param(self, name: str) -> Any:
         return self.get_parameter(name).value
 
@@ -337,7 +353,36 @@ class DisparityNode(Node):
             for matched in done:
                 if self._slot.put(_Pending(matched, time.monotonic())):
                     pass  # the older pending pair was dropped (counted in the slot)
+            self._explain_unmatched()
         return cb
+
+    def _explain_unmatched(self) -> None:
+        """A throttled warning when images were given up unmatched, saying why and what to do."""
+        stats = self._sync.stats
+        why = dict(stats.why)
+        new = {k: why.get(k, 0) - self._why_reported.get(k, 0) for k in why}
+        if not any(v > 0 for v in new.values()):
+            return
+        self._why_reported = why
+        received = f"received so far: left {stats.received['left']}, right {stats.received['right']}"
+        if new.get("partner_missing", 0) > 0:
+            fewer = min(("left", "right"), key=lambda s: stats.received[s])
+            self._warn("partner_missing", f"{why['partner_missing']} images were dropped because their "
+                       f"{'right' if fewer == 'right' else 'left'}-side partner never arrived ({received}): "
+                       "the images were lost before reaching this node, typically large images in transport. "
+                       f"Fix: reliable QoS (-p qos_overrides.{self.input_topics[fewer + '_image']}.subscription."
+                       "reliability:=reliable, and the same for the other image), the shared-memory Fast DDS profile "
+                       f"(export FASTRTPS_DEFAULT_PROFILES_FILE=<share>/cot_stereo_ros/config/{FASTDDS_PROFILE}), "
+                       "or larger socket buffers (sysctl net.core.rmem_max)")
+        if new.get("stamp_mismatch", 0) > 0:
+            ms = stats.worst_offset_ns / 1e6
+            self._warn("stamp_mismatch", f"{why['stamp_mismatch']} images were dropped because their partner has "
+                       f"another stamp (up to {ms:.1f} ms apart; {received}): the cameras are not stamped together. "
+                       f"Fix: -p approximate_sync:=true -p approximate_sync_tolerance_seconds:={max(ms * 1.5, 1) / 1e3:.3f}")
+        if new.get("partner_late", 0) > 0:
+            self._warn("partner_late", f"{why['partner_late']} images arrived after their partner had been given up "
+                       f"({received}): one input lags the other. Fix: a larger queue_size "
+                       f"(now {self._sync.queue_size})")
 
     def _info_cb(self, side: str) -> Callable[[CameraInfo], None]:
         def cb(msg: CameraInfo) -> None:
@@ -381,10 +426,22 @@ class DisparityNode(Node):
             self._stats.add("idle")
             return
         left_msg, right_msg = item.matched["left"], item.matched["right"]
+        limit = self._param("max_pixels")
+        for msg in (left_msg, right_msg):  # raw images say their size before decoding; compressed ones below
+            w, h = int(getattr(msg, "width", 0) or 0), int(getattr(msg, "height", 0) or 0)
+            if limit and w * h > limit:
+                self._bad_input(f"image of {w}x{h} = {w * h / 1e6:.1f} MP exceeds max_pixels ({limit / 1e6:.1f} MP): "
+                                "resize it upstream (image_proc resize) or raise -p max_pixels")
+                return
         try:
             left, right = decode_any(left_msg), decode_any(right_msg)
         except CodecError as exc:
             self._bad_input(f"cannot use the image pair: {exc}")
+            return
+        if limit and left.shape[0] * left.shape[1] > limit:
+            h, w = left.shape[:2]
+            self._bad_input(f"image of {w}x{h} = {w * h / 1e6:.1f} MP exceeds max_pixels ({limit / 1e6:.1f} MP): "
+                            "resize it upstream (image_proc resize) or raise -p max_pixels")
             return
         if left.shape != right.shape:
             self._bad_input(f"left image is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
@@ -517,7 +574,8 @@ class DisparityNode(Node):
             t_prev, prev = self._stats.last_snapshot
             cur = collections.Counter(self._stats.count)
             cur.update({"left": sync.received["left"], "right": sync.received["right"], "pairs": self._slot.put_count,
-                        "dropped_sync": sync.dropped, "dropped_busy": self._slot.dropped, "resets": sync.resets})
+                        "dropped_sync": sync.dropped, "dropped_busy": self._slot.dropped, "resets": sync.resets,
+                        **{f"why_{k}": v for k, v in sync.why.items()}})
             self._stats.last_snapshot = (now, cur)
             window = [x for x in self._stats.latency if x[0] > t_prev]
             last_error = self._stats.last_error
@@ -533,7 +591,12 @@ class DisparityNode(Node):
             "latency mean (ms)": f"{np.mean(lat):.1f}" if lat else "n/a",
             "latency max (ms)": f"{np.max(lat):.1f}" if lat else "n/a",
             "inference mean (ms)": f"{np.mean(inf):.1f}" if inf else "n/a",
+            "left images received (total)": str(cur["left"]),
+            "right images received (total)": str(cur["right"]),
             "dropped unmatched (total)": str(cur["dropped_sync"]),
+            "unmatched: partner never arrived (total)": str(cur["why_partner_missing"]),
+            "unmatched: partner with another stamp (total)": str(cur["why_stamp_mismatch"]),
+            "unmatched: partner arrived too late (total)": str(cur["why_partner_late"]),
             "dropped busy, latest wins (total)": str(cur["dropped_busy"]),
             "bad inputs (total)": str(cur["bad_input"]),
             "failed frames (total)": str(cur["failed"]),
@@ -546,8 +609,13 @@ class DisparityNode(Node):
             level, message = DiagnosticStatus.ERROR, f"frames failing: {last_error}"
         elif delta.get("bad_input", 0) or delta.get("no_camera_info", 0):
             level, message = DiagnosticStatus.WARN, "bad inputs or missing camera_info"
+        elif delta.get("why_partner_missing", 0):
+            level, message = DiagnosticStatus.WARN, ("images lost before reaching the node (one side's partner never "
+                                                     "arrived): use reliable QoS or the shared-memory DDS profile")
+        elif delta.get("why_stamp_mismatch", 0):
+            level, message = DiagnosticStatus.WARN, "left/right stamps differ: use approximate_sync"
         elif delta.get("dropped_sync", 0):
-            level, message = DiagnosticStatus.WARN, "unmatched left/right images (check stamps / approximate_sync)"
+            level, message = DiagnosticStatus.WARN, "unmatched left/right images (one input lags: raise queue_size)"
         elif delta.get("left", 0) == 0 and delta.get("right", 0) == 0:
             level, message = DiagnosticStatus.WARN, "no input images"
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: stereo disparity", message=message,
