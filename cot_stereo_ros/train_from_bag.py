@@ -118,6 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set train.optim.lr=1e-4 --set select.rate_hz=5")
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g.add_argument("--resume", action="store_true",
+                   help="continue the unfinished run in OUT (killed, interrupted, out of budget) exactly; this is "
+                        "also what happens by default when OUT holds one")
+    g.add_argument("--restart", action="store_true", help="start over even if OUT holds an unfinished run")
     g.add_argument("--keep-worse", action="store_true",
                    help="write the adapted weights even when the held-out check finds them worse than the starting "
                         "weights (default: keep the starting weights and say so)")
@@ -384,6 +388,26 @@ def pair_folders(inputs: Sequence[str]) -> list[Path] | None:
     return paths
 
 
+def interrupted_run(train_dir: Path, args: argparse.Namespace, say) -> int | None:
+    """The total steps of an unfinished run in ``train_dir`` to resume (killed, Ctrl-C, budget), or
+    None to start fresh: a finished run, no run, or ``--restart``. ``--resume`` insists on one."""
+    from cot_stereo_ros.training.trainer import load_state
+
+    path = train_dir / "state.pt"
+    if args.restart or not path.is_file():
+        if args.resume:
+            raise AdaptError(f"--resume: {path}: no earlier run to resume")
+        return None
+    saved = load_state(path)
+    step, total = int(saved["step"]), int(saved["total_steps"])
+    if step >= total:
+        if args.resume:
+            raise AdaptError(f"--resume: the run in {train_dir} is complete ({step} of {total} steps)")
+        return None
+    say(f"resuming the unfinished run in {train_dir} at step {step} of {total} (--restart to start over)")
+    return total
+
+
 def safety_verdict(before: Evaluation | None, after: Evaluation | None, tolerance: float) -> str:
     """'better', 'worse' (held-out photometric error up by more than ``tolerance``, relative) or
     'unchecked' (no held-out pairs)."""
@@ -455,14 +479,20 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     train_set = BagPairDataset(cache, train_idx)
     budget = float(cfg["time_budget_s"]) if cfg.get("time_budget_s") else None
-    steps = plan_steps(cfg, tcfg, train_set, init, out, budget, say)
+    resume = interrupted_run(out / "train", args, say)
+    steps = resume if resume else plan_steps(cfg, tcfg, train_set, init, out, budget, say)
     tcfg["schedule"]["steps"] = steps
     tcfg["budget"]["time_s"] = budget
     crop = tcfg["data"]["crop"]
     say(f"training: {steps} steps of {batch} pairs{f' (crop {crop[0]}x{crop[1]})' if crop else ''}, "
         f"{tcfg['model']['name']} backbone, at most {_fmt_time(budget) if budget else 'unlimited time'} (--time-budget)")
     t1 = time.monotonic()
-    result = train(tcfg, train_set, None, init=init, out_dir=out / "train")
+    try:
+        result = train(tcfg, train_set, None, init=init, out_dir=out / "train", resume=bool(resume))
+    except ValueError as exc:
+        if resume:
+            raise AdaptError(f"cannot resume the run in {out / 'train'}: {exc} (--restart to start over)") from None
+        raise
     t_train = time.monotonic() - t1
     after = evaluate(result.checkpoint, cache, eval_idx, int(rep_cfg["figure_pairs"]), device) if eval_idx else None
 
@@ -494,6 +524,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "image_size": cache.info.get("image_size"),
         "init": str(init) if init else "scratch",
         "steps": result.step, "total_steps": result.total_steps, "interrupted": result.interrupted,
+        "resumed": bool(resume),
         "time_s": {"extract": round(t_extract, 2), "train": round(t_train, 2), "total": round(total, 2)},
         "before": before.as_dict() if before else None,
         "after": after.as_dict() if after else None,

@@ -177,3 +177,21 @@ def test_network_agreement_removes_gross_errors(street):
     assert (np.abs(d - street.disp_left)[m] <= 1.0).mean() >= 0.95
     with pytest.raises(ProxyError, match="no reference network"):
         proxy_labels(street.left, street.right, cfg)
+
+
+def test_an_unfinished_run_resumes_where_it_stopped(pair_folder, tmp_path, capsys):
+    out = tmp_path / "o"
+    argv = [str(pair_folder), "--out", str(out), "--init", "scratch", *FAST]
+    argv[argv.index("--steps") + 1] = "4"
+    assert train_from_bag.cli(argv + ["--set", "train.budget.steps=2"]) == 0  # stops at step 2 of 4, like a kill
+    assert json.loads((out / "report.json").read_text())["steps"] == 2
+    capsys.readouterr()
+    assert train_from_bag.cli(argv) == 0
+    text = capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    assert "resuming the unfinished run" in text and "at step 2 of 4" in text
+    assert report["resumed"] and report["steps"] == 4 and report["total_steps"] == 4
+    assert train_from_bag.cli(argv) == 0  # a finished run in OUT: a fresh start
+    assert not json.loads((out / "report.json").read_text())["resumed"]
+    assert train_from_bag.cli(argv + ["--resume"]) == 2
+    assert "is complete" in capsys.readouterr().err
