@@ -64,6 +64,20 @@ augment:                # cot_stereo_ros.training.augment.AugmentConfig
   noise: 0.02
   gain: 0.05
   max_disp: null        # null: the network's max_disp
+camera:                 # camera realism of supervised batches, cot_stereo_ros.training.camera (supervised mode)
+  enabled: false
+  grey_prob: 0.2        # both views to luminance (mono cameras, ETH3D)
+  misalign_prob: 0.5    # right view shifted vertically (imperfect rectification) ...
+  misalign_px: 0.5      # ... by up to this many pixels
+  gain: 0.15            # per-view exposure: gain in [1/(1+g), 1+g]
+  gamma: 0.15           # per-view gamma in [1/(1+g), 1+g]
+  vignetting: 0.3       # per-view 1 - k r^2, k up to this
+  blur_prob: 0.3        # per-view defocus ...
+  blur_sigma: 1.2       # ... Gaussian sigma up to this (px)
+  shot: 0.03            # shot noise std at full scale (times sqrt(I))
+  read: 0.01            # read noise std
+  jpeg_prob: 0.3        # both views JPEG-compressed ...
+  jpeg_quality: [60, 95]  # ... at one quality in this range
 data:
   batch_size: 4         # pairs per process and step
   crop: [256, 512]      # random shared crop (H, W) of both views; null: full images
@@ -91,3 +105,6 @@ dataset:                # what the CLI (python -m cot_stereo_ros.train) trains o
   seed: 0               # synthetic scene seed
   domain: null          # synthetic domain preset (default | shifted)
   synthetic: null       # overrides of config/synthetic.yaml, e.g. "{render_scale: 0.5}"
+  proxy_sources: []     # folders of real pairs (images only) trained on with confident SGBM matches as targets
+                        # (section proxy), beside the sources above (supervised mode)
+  proxy_repeat: 1       # each proxy source appears this many times in the mix (weights real against synthetic)

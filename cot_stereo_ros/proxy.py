@@ -118,11 +118,12 @@ def _uint8(img: torch.Tensor) -> np.ndarray:
 class ProxyLabelDataset(Dataset):
     """``base``'s samples plus ``proxy`` (1xHxW float32) and ``proxy_valid`` (1xHxW bool), computed
     from the sample's own images on first use and kept in memory (a training set is a few hundred
-    pairs at most; each label costs two SGBM runs)."""
+    pairs at most; each label costs two SGBM runs). ``as_truth``: store them as ``disp`` / ``valid``
+    instead, the targets of a supervised run (``train.py``'s ``dataset.proxy_sources``)."""
 
     def __init__(self, base: Dataset, cfg: ProxyConfig | Mapping[str, Any] | None = None,
-                 reference: Reference | None = None) -> None:
-        self.base = base
+                 reference: Reference | None = None, as_truth: bool = False) -> None:
+        self.base, self.as_truth = base, as_truth
         self.cfg = cfg if isinstance(cfg, ProxyConfig) else ProxyConfig.from_dict(cfg)
         if self.cfg.agree_network is not None and reference is None:
             raise ProxyError("proxy agree_network is set but no reference network was given")
@@ -141,7 +142,10 @@ class ProxyLabelDataset(Dataset):
         if i not in self._labels:
             d, ok = proxy_labels(_uint8(sample["left"]), _uint8(sample["right"]), self.cfg, self.reference)
             self._labels[i] = (torch.from_numpy(d)[None], torch.from_numpy(ok)[None])
-        sample["proxy"], sample["proxy_valid"] = self._labels[i]
+        if self.as_truth:  # sparse targets of a supervised run (real pairs beside synthetic ones)
+            sample["disp"], sample["valid"] = self._labels[i]
+        else:
+            sample["proxy"], sample["proxy_valid"] = self._labels[i]
         return sample
 
 

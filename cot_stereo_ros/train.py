@@ -17,33 +17,49 @@ from pathlib import Path
 from .config import ConfigError, load_config, merge, parse_overrides
 
 
-def build_datasets(ds_cfg: dict):
-    """(train, val) datasets from the ``dataset`` config section."""
-    from torch.utils.data import Subset
+def build_datasets(ds_cfg: dict, proxy_cfg: dict | None = None):
+    """(train, val) datasets from the ``dataset`` config section (``proxy_cfg``: the ``proxy`` section,
+    for ``dataset.proxy_sources``)."""
+    from torch.utils.data import ConcatDataset, Subset
 
     source = str(ds_cfg["source"])
     if source == "synthetic":
         from .data.datasets import SyntheticStereoDataset
 
         kw = dict(cfg=ds_cfg.get("synthetic") or {}, domain=ds_cfg.get("domain"))
-        train = SyntheticStereoDataset(int(ds_cfg["pairs"]), seed=int(ds_cfg["seed"]), **kw)
+        parts = [SyntheticStereoDataset(int(ds_cfg["pairs"]), seed=int(ds_cfg["seed"]), **kw)]
         val = SyntheticStereoDataset(int(ds_cfg["val_pairs"]), seed=int(ds_cfg["seed"]) + 1, **kw) if ds_cfg["val_pairs"] else None
-        return train, val
-    from torch.utils.data import ConcatDataset
+    else:
+        from .data.datasets import FolderStereoDataset
 
-    from .data.datasets import FolderStereoDataset
-
-    folders = [str(f) for f in ds_cfg["source"]] if isinstance(ds_cfg["source"], (list, tuple)) else [source]
-    for folder in folders:
-        if not Path(folder).is_dir():
-            raise ConfigError(f"dataset.source {folder!r} is neither 'synthetic' nor a dataset folder")
-    parts = [FolderStereoDataset(f, ds_cfg.get("layout")) for f in folders]
-    last = parts[-1]  # validation: the last N pairs of the last folder
-    k = min(int(ds_cfg["val_pairs"] or 0), len(last) - 1)
-    val = Subset(last, range(len(last) - k, len(last))) if k > 0 else None
-    if val is not None:
-        parts[-1] = Subset(last, range(len(last) - k))
+        folders = [str(f) for f in ds_cfg["source"]] if isinstance(ds_cfg["source"], (list, tuple)) else [source]
+        for folder in folders:
+            if not Path(folder).is_dir():
+                raise ConfigError(f"dataset.source {folder!r} is neither 'synthetic' nor a dataset folder")
+        parts = [FolderStereoDataset(f, ds_cfg.get("layout")) for f in folders]
+        last = parts[-1]  # validation: the last N pairs of the last folder
+        k = min(int(ds_cfg["val_pairs"] or 0), len(last) - 1)
+        val = Subset(last, range(len(last) - k, len(last))) if k > 0 else None
+        if val is not None:
+            parts[-1] = Subset(last, range(len(last) - k))
+    parts += proxy_parts(ds_cfg, proxy_cfg)
     return (parts[0] if len(parts) == 1 else ConcatDataset(parts)), val
+
+
+def proxy_parts(ds_cfg: dict, proxy_cfg: dict | None) -> list:
+    """``dataset.proxy_sources``: folders of real pairs (images only: a folder's own ground truth is
+    never read) whose confident SGBM matches are the targets, each ``dataset.proxy_repeat`` times."""
+    sources = ds_cfg.get("proxy_sources") or []
+    if not sources:
+        return []
+    from .data.datasets import FolderImageDataset
+    from .proxy import ProxyLabelDataset
+
+    for folder in sources:
+        if not Path(folder).is_dir():
+            raise ConfigError(f"dataset.proxy_sources: {folder!r} is not a folder")
+    repeat = int(ds_cfg.get("proxy_repeat") or 1)
+    return [ProxyLabelDataset(FolderImageDataset(str(f)), proxy_cfg, as_truth=True) for f in sources] * repeat
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             out = Path(args.out)
             cfg = load_config("train.yaml", args.config, args.overrides)
-        train_set, val_set = build_datasets(cfg["dataset"])
+        train_set, val_set = build_datasets(cfg["dataset"], cfg.get("proxy"))
         result = train(cfg, train_set, val_set, init=args.init, out_dir=out, resume=bool(args.resume))
     except (ConfigError, TrainError, ValueError) as exc:
         print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)

@@ -129,3 +129,48 @@ def test_zoomed_out_borders_are_invalid_targets():
 def test_bad_settings_are_clear_errors(bad):
     with pytest.raises(augment.AugmentError):
         augment.AugmentConfig.from_dict(bad)
+
+
+CAMERA_OFF = dict(enabled=True, grey_prob=0.0, misalign_prob=0.0, gain=0.0, gamma=0.0, vignetting=0.0, blur_prob=0.0,
+                  shot=0.0, read=0.0, jpeg_prob=0.0)
+CAMERA_CASES = {
+    "grey": dict(CAMERA_OFF, grey_prob=1.0),
+    "misalign": dict(CAMERA_OFF, misalign_prob=1.0, misalign_px=0.5),
+    "exposure": dict(CAMERA_OFF, gain=0.15, gamma=0.15),
+    "vignetting": dict(CAMERA_OFF, vignetting=0.3),
+    "defocus": dict(CAMERA_OFF, blur_prob=1.0, blur_sigma=1.2),
+    "noise": dict(CAMERA_OFF, shot=0.03, read=0.01),
+    "jpeg": dict(CAMERA_OFF, jpeg_prob=1.0, jpeg_quality=[60, 70]),
+    "everything": dict(enabled=True, grey_prob=0.5, misalign_prob=1.0, blur_prob=1.0, jpeg_prob=1.0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CAMERA_CASES))
+def test_camera_realism_keeps_the_stereo_geometry(name):
+    """The untouched truth still warps the transformed right view onto the transformed left view far
+    better than a disparity 2 px off; each effect changes the images (it is not a no-op)."""
+    from cot_stereo_ros.training.camera import CameraConfig, apply_camera
+
+    left, right, d_left, _ = slanted_plane()
+    cfg = CameraConfig.from_dict(CAMERA_CASES[name])
+    l2, r2 = apply_camera(cfg, left, right, torch.Generator().manual_seed(3))
+    assert l2.shape == left.shape and 0.0 <= float(l2.min()) and float(r2.max()) <= 1.0
+    assert (l2 - left).abs().max() > 1e-3 or (r2 - right).abs().max() > 1e-3
+    valid = torch.ones_like(d_left, dtype=torch.bool)
+    assert _err(l2, r2, d_left, valid) < 0.5 * _err(l2, r2, d_left + 2.0, valid)
+    if name == "grey":
+        assert torch.allclose(l2[:, 0], l2[:, 1]) and torch.allclose(r2[:, 1], r2[:, 2])
+
+
+def test_camera_realism_off_is_the_identity_and_bad_settings_fail():
+    from cot_stereo_ros.training.camera import CameraConfig, CameraError, apply_camera
+
+    left, right, _, _ = slanted_plane()
+    l2, r2 = apply_camera(CameraConfig.from_dict({"enabled": False}), left, right, torch.Generator().manual_seed(0))
+    assert l2 is left and r2 is right
+    with pytest.raises(CameraError, match="probability"):
+        CameraConfig.from_dict({"grey_prob": 2.0})
+    with pytest.raises(CameraError, match="jpeg_quality"):
+        CameraConfig.from_dict({"jpeg_quality": [90, 10]})
+    with pytest.raises(CameraError, match="unknown camera key"):
+        CameraConfig.from_dict({"gray_prob": 0.1})

@@ -216,6 +216,27 @@ def test_dataset_source_may_list_several_folders(tmp_path):
         build_datasets({"source": [str(a), str(tmp_path / "nope")], "layout": None, "val_pairs": 1})
 
 
+def test_proxy_sources_join_the_mix_with_sgbm_targets_not_their_truth(tmp_path):
+    """Real pairs without labels (dataset.proxy_sources) enter supervised training with confident SGBM
+    matches as targets; a folder's own ground truth is never read."""
+    from cot_stereo_ros.data.readers import save_synthetic_folder
+    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.proxy import proxy_labels
+    from cot_stereo_ros.train import build_datasets
+
+    cfg = {"render_scale": 0.3}
+    a = save_synthetic_folder([render_pair(s, cfg) for s in (1, 2)], tmp_path / "a")
+    real = save_synthetic_folder([render_pair(s, cfg) for s in (7,)], tmp_path / "real")  # stands in for a drive
+    train, _ = build_datasets({"source": [str(a)], "layout": None, "val_pairs": 0,
+                               "proxy_sources": [str(real)], "proxy_repeat": 3})
+    assert len(train) == 2 + 3
+    sample = train[2]
+    pair = render_pair(7, cfg)
+    d, ok = proxy_labels(pair.left, pair.right)
+    assert torch.equal(sample["valid"][0], torch.from_numpy(ok)) and torch.equal(sample["disp"][0], torch.from_numpy(d))
+    assert not torch.equal(sample["disp"][0][ok], torch.from_numpy(pair.disp_left)[torch.from_numpy(ok)])
+
+
 def test_provenance_names_the_training_folders(tmp_path):
     from torch.utils.data import ConcatDataset, Subset
 

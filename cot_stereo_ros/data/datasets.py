@@ -111,3 +111,14 @@ class FolderStereoDataset(Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         p = self.reader[i]
         return sample_dict(p.left, p.right, p.disp, p.valid, p.occ)
+
+
+class FolderImageDataset(FolderStereoDataset):
+    """The images of a dataset folder without its ground truth (``left``, ``right`` only): real
+    pairs used without labels (proxy supervision, adaptation)."""
+
+    def describe(self) -> str:
+        return f"{self.reader.layout} folder {self.reader.root} ({len(self)} pairs, images only)"
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return sample_dict(*self.reader.images(i))

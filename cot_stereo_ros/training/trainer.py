@@ -44,6 +44,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..fileio import atomic_write, remove_stale_temporaries
 from . import augment as aug
 from .coteach import CoTeachConfig, coteach_step
+from .camera import CameraConfig, apply_camera
 from .schedule import learning_rate, occlusion_threshold
 
 STATE_FORMAT = "cot_stereo_ros.train_state"
@@ -353,6 +354,7 @@ def train(
     try:
         ct = CoTeachConfig.from_dict(cfg["coteach"])
         acfg = aug.AugmentConfig.from_dict(cfg["augment"])
+        camera_cfg = CameraConfig.from_dict(cfg.get("camera"))
     except ValueError as exc:
         raise TrainError(str(exc)) from None
     device = _device(str(cfg.get("device", "auto")))
@@ -457,6 +459,10 @@ def train(
                 if prior_net is not None:
                     with torch.no_grad():
                         batch_data["prior"] = prior_net(batch_data["left"], batch_data["right"])
+                if camera_cfg.enabled and ct.mode == "supervised":
+                    cam_gen = torch.Generator().manual_seed(seed * 1_000_033 + step * 17 + rank)
+                    batch_data["left"], batch_data["right"] = apply_camera(camera_cfg, batch_data["left"],
+                                                                           batch_data["right"], cam_gen)
                 gen = torch.Generator(device=device).manual_seed(seed * 1_000_003 + step * 31 + rank)
                 logs = coteach_step(nets, opts, batch_data, R_at(step), ct, acfg, gen)
                 for avg, model in zip(emas, models):
