@@ -32,8 +32,7 @@ import torch.nn.functional as F
 
 from .metrics import kitti_fill
 from .models import StereoModel, default_checkpoint_path, load_checkpoint
-from .models.registry import build_model
-from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion, fuse_left_right
+from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
 
 BACKENDS = ("torch", "onnxruntime")
 OCCLUSION = (*OCCLUSION_METHODS, "none")
@@ -345,8 +344,7 @@ class StereoEngine:
         with self._lock, torch.inference_mode():
             occ = None
             if two_views:  # right view = flip(net(flip(R), flip(L))), batched with the left pass
-                disp = self._run(torch.cat((lt, rt.flip(-1)), 0), torch.cat((rt, lt.flip(-1)), 0)).float().cpu()
-                d_left, d_right = disp[:n], disp[n:].flip(-1)
+                d_left, d_right, _ = split_two_view(self._run(*two_view_batch(lt, rt)).float().cpu(), n)
                 if want_occ:
                     occ = estimate_occlusion(d_left, d_right, self.occlusion)
             else:
@@ -369,8 +367,3 @@ class StereoEngine:
 def _resize_batch(a: np.ndarray, width: int, height: int, interpolation: int) -> np.ndarray:
     """``cv2.resize`` of every image of a batch (N x H x W [x C]) to ``width`` x ``height``."""
     return np.stack([cv2.resize(x, (width, height), interpolation=interpolation) for x in a])
-
-
-def build_engine_for_test(name: str = "fast", **config: Any) -> StereoEngine:
-    """An engine around a freshly built (untrained) model: for tests and benchmarks only."""
-    return StereoEngine(build_model(name, **config))

@@ -1,7 +1,8 @@
 """Occlusion maps from left/right disparities (1 = occluded), always under no-grad.
 
 * :func:`left_right_disparities`: both views' disparities from one network in ONE forward: the
-  right-view disparity is ``flip(net(flip(right), flip(left)))``, batched with the left pass.
+  right-view disparity is ``flip(net(flip(right), flip(left)))``, batched with the left pass
+  (:func:`two_view_batch` / :func:`split_two_view`, also used by the engine and the trainer).
 * :func:`range_map_occlusion`: the range map of Wang et al. (CVPR 2018): forward-splat every right
   pixel x' to x' + d_R(x') with linear weights; visibility = clamp(sum, 0, 1); O = 1 - visibility.
 * :func:`lr_check_occlusion`: left-right consistency check (occluded where the two disparities
@@ -27,6 +28,22 @@ def _check(name: str, d: torch.Tensor) -> None:
         raise ValueError(f"{name} must be a Bx1xHxW disparity tensor, got {shape}")
 
 
+def two_view_batch(left: torch.Tensor, right: torch.Tensor, *extra: tuple[torch.Tensor, torch.Tensor]
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The network inputs of the two-view pass: ``[left; flip(right); extra lefts]`` against
+    ``[right; flip(left); extra rights]`` (the right view's disparity is the mirrored problem's)."""
+    lefts, rights = [left, right.flip(-1)], [right, left.flip(-1)]
+    for el, er in extra:
+        lefts.append(el)
+        rights.append(er)
+    return torch.cat(lefts, 0), torch.cat(rights, 0)
+
+
+def split_two_view(disp: torch.Tensor, b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The output of :func:`two_view_batch`'s forward -> (d_left, d_right, the extra pairs' part)."""
+    return disp[:b], disp[b : 2 * b].flip(-1), disp[2 * b :]
+
+
 def left_right_disparities(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor,
                            with_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """(d_left, d_right), each Bx1xHxW, from ONE forward of ``model`` on a 2B batch.
@@ -36,9 +53,7 @@ def left_right_disparities(model: torch.nn.Module, left: torch.Tensor, right: to
     returned detached.
     """
     with torch.set_grad_enabled(with_grad and torch.is_grad_enabled()):
-        b = left.shape[0]
-        disp = model(torch.cat((left, right.flip(-1)), 0), torch.cat((right, left.flip(-1)), 0))
-        d_left, d_right = disp[:b], disp[b:].flip(-1)
+        d_left, d_right, _ = split_two_view(model(*two_view_batch(left, right)), left.shape[0])
     return d_left, d_right.detach()
 
 

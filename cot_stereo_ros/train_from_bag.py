@@ -231,7 +231,6 @@ def evaluate(checkpoint: Path, cache, indices: Sequence[int], figure_pairs: int,
         out = engine.infer(left, right)
         disp = np.asarray(out.disparity, np.float32)
         occ = np.asarray(out.occlusion, np.float32) if out.occlusion is not None else np.zeros_like(disp)
-        L = torch.from_numpy(left).permute(2, 0, 1).float()[None]
         R = torch.from_numpy(right).permute(2, 0, 1).float()[None]
         warped = warp_right_to_left(R, torch.from_numpy(disp)[None, None])[0].permute(1, 2, 0).numpy()
         err = np.abs(warped - left.astype(np.float32)).mean(axis=2)
@@ -567,7 +566,7 @@ def report_markdown(r: dict[str, Any]) -> str:
     lines.append(f"- adapted checkpoint: {r['checkpoint']}")
     c = r.get("check") or {}
     if c.get("verdict") == "worse":
-        lines.append(f"- **check: the adapted network is worse on the held-out pairs**; "
+        lines.append("- **check: the adapted network is worse on the held-out pairs**; "
                      + ("the output holds the starting weights (the adapted ones: "
                         f"{c['adapted_weights']})" if c.get("kept_starting_weights") else "written anyway (--keep-worse)"))
     elif c.get("verdict"):

@@ -7,11 +7,11 @@ This module runs it over a stream and reports what was found and dropped.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 from cot_stereo_ros.sync import StereoSynchronizer, SyncConfigError, validate_sync_params
 
-__all__ = ["PairingReport", "Pairer", "pair_stream", "SyncConfigError", "validate_sync_params"]
+__all__ = ["PairingReport", "Pairer", "SyncConfigError", "validate_sync_params"]
 
 
 @dataclasses.dataclass
@@ -78,14 +78,3 @@ class Pairer:
             "unmatched": st.dropped_unmatched, "queue overflow": st.dropped_overflow,
             "stale": st.dropped_stale, "duplicate stamp": st.dropped_duplicate,
         }
-
-
-def pair_stream(items: Iterable[tuple[str, int, Any]], mode: str = "exact", tolerance_s: float = 0.0,
-                queue_size: int = 10, report: list | None = None) -> Iterator[tuple[int, Any, int, Any]]:
-    """Pairs from a stream of ``(side, stamp_ns, item)``; the final report is appended to ``report``."""
-    p = Pairer(mode, tolerance_s, queue_size)
-    for side, stamp, item in items:
-        yield from p.push(side, stamp, item)
-    rep = p.finish()
-    if report is not None:
-        report.append(rep)

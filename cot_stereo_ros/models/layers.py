@@ -27,18 +27,6 @@ class ResBlock(nn.Module):
         return self.act(x + self.c2(self.act(self.c1(x))))
 
 
-def correlation_volume(fl: torch.Tensor, fr: torch.Tensor, levels: int) -> torch.Tensor:
-    """BxCxHxW features -> BxDxHxW mean-over-channels correlation, D = levels.
-
-    Entry d at column x is <fl(x), fr(x - d)>; columns x < d (no match in view) are 0.
-    Built from shifted slices of a left-padded right map (export-friendly, no in-place writes).
-    """
-    w = fl.shape[-1]
-    fr_p = F.pad(fr, (levels - 1, 0))
-    return torch.stack([(fl * fr_p[..., levels - 1 - d: levels - 1 - d + w]).mean(1)
-                        for d in range(levels)], 1)
-
-
 def groupwise_correlation(fl: torch.Tensor, fr: torch.Tensor, levels: int, groups: int) -> torch.Tensor:
     """BxCxHxW features -> (B*D)xGxHxW group-wise correlation (GwcNet): channel groups' dot products.
 
@@ -96,16 +84,3 @@ def exact(x: torch.Tensor) -> torch.autocast:
     """Autocast off on ``x``'s device: for disparity arithmetic, soft-argmin and warps, which
     must stay float32 when the convolutions run in bf16/fp16 (engine ``precision``)."""
     return torch.autocast(x.device.type, enabled=False)
-
-
-def convex_upsample(disp: torch.Tensor, mask: torch.Tensor, factor: int) -> torch.Tensor:
-    """RAFT's convex upsampling: Bx1xhxw disparity (already in *output* pixel units) and
-    Bx(factor^2*9)xhxw mask logits (channel = sub-pixel * 9 + neighbour) -> Bx1x(h*f)x(w*f): each
-    fine pixel a convex combination of its coarse 3x3 neighbourhood (sharp at object edges).
-    Works in NHWC so the softmax and the weighted sum reduce over contiguous memory."""
-    b, _, h, w = disp.shape
-    m = torch.softmax(mask.permute(0, 2, 3, 1).reshape(b, h, w, factor * factor, 9), dim=-1)
-    p = F.pad(disp, (1, 1, 1, 1), mode="replicate")[:, 0]
-    nb = torch.stack([p[:, i:i + h, j:j + w] for i in range(3) for j in range(3)], -1)  # b, h, w, 9
-    up = (m * nb.unsqueeze(3)).sum(-1)  # b, h, w, f*f
-    return up.view(b, h, w, factor, factor).permute(0, 1, 3, 2, 4).reshape(b, 1, h * factor, w * factor)

@@ -119,12 +119,10 @@ def forward_outputs(net, left, right, params: augment.AugmentParams | None, aug_
     if not cfg.needs_occlusion:  # proxy labels (and L_sm) alone: no right view, no occlusion
         D = net(left, right)
         return Outputs(D, torch.zeros_like(D.detach()), None, None, None)
-    lefts, rights = [left, right.flip(-1)], [right, left.flip(-1)]
-    if params is not None:
-        lefts.append(aug_pair[0])
-        rights.append(aug_pair[1])
-    d = net(torch.cat(lefts), torch.cat(rights))
-    D, d_right = d[:b], d[b : 2 * b].flip(-1).detach()
+    from cot_stereo_ros.occlusion import split_two_view, two_view_batch
+
+    D, d_right, D_t_star = split_two_view(net(*two_view_batch(left, right, *([aug_pair] if params is not None else []))), b)
+    d_right = d_right.detach()
     O_left, O_right = occlusion_maps(D.detach(), d_right, cfg.occlusion)
     if params is None:
         return Outputs(D, O_left, None, None, None)
@@ -132,7 +130,7 @@ def forward_outputs(net, left, right, params: augment.AugmentParams | None, aug_
         max_disp = getattr(_unwrap(net), "max_disp", None)
         D_t, valid = augment.transform_disparity(params, D.detach(), d_right, max_disp)
         O_t = augment.transform_mask(params, 1.0 - O_left, 1.0 - O_right) * valid
-    return Outputs(D, O_left, D_t, d[2 * b :], O_t)
+    return Outputs(D, O_left, D_t, D_t_star, O_t)
 
 
 def apply_threshold(O: torch.Tensor, R: float) -> torch.Tensor:
