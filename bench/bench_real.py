@@ -91,32 +91,39 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
 def run(data: Path, groups: list[str], configs: list[str], checkpoints: dict[str, str | None],
         log: Callable[[str], Any] = print) -> dict[str, Any]:
     """Score every runner on every pair of every group; pooled metrics per group and per pair."""
+    with tempfile.TemporaryDirectory() as scratch:
+        folders = {g: group_folder(data, g, Path(scratch)) for g in groups}
+        return run_folders(folders, configs, checkpoints, log)
+
+
+def run_folders(folders: dict[str, Path], configs: list[str], checkpoints: dict[str, str | None],
+                log: Callable[[str], Any] = print) -> dict[str, Any]:
+    """:func:`run` on explicit ``{group name: dataset folder}``."""
     from cot_stereo_ros.data.readers import open_folder
     from cot_stereo_ros.metrics import combine, disparity_metrics
 
     runners = make_runners(configs, checkpoints)
     results: dict[str, Any] = {"groups": {}, "per_pair": {}}
-    with tempfile.TemporaryDirectory() as scratch:
-        for g in groups:
-            reader = open_folder(group_folder(data, g, Path(scratch)))
-            per: dict[str, list[dict]] = {k: [] for k in runners}
-            rows = []
-            t0 = time.perf_counter()
-            for i in range(len(reader)):
-                pair = reader[i]
-                if pair.disp is None:
-                    continue
-                row = {"name": pair.name}
-                for label, fn in runners.items():
-                    d = fn(pair)
-                    s = disparity_metrics(d, pair.disp, valid=pair.valid, occ=pair.occ)
-                    per[label].append(s)
-                    row[label] = {k: s[k] for k in ("d1_all", "epe_all", "bad2_all")}
-                rows.append(row)
-            results["groups"][g] = {label: combine(v) for label, v in per.items()}
-            results["groups"][g]["_pairs"] = len(rows)
-            results["per_pair"][g] = rows
-            log(f"{g}: {len(rows)} pairs, {time.perf_counter() - t0:.0f} s")
+    for g, folder in folders.items():
+        reader = open_folder(folder)
+        per: dict[str, list[dict]] = {k: [] for k in runners}
+        rows = []
+        t0 = time.perf_counter()
+        for i in range(len(reader)):
+            pair = reader[i]
+            if pair.disp is None:
+                continue
+            row = {"name": pair.name}
+            for label, fn in runners.items():
+                d = fn(pair)
+                s = disparity_metrics(d, pair.disp, valid=pair.valid, occ=pair.occ)
+                per[label].append(s)
+                row[label] = {k: s[k] for k in ("d1_all", "epe_all", "bad2_all")}
+            rows.append(row)
+        results["groups"][g] = {label: combine(v) for label, v in per.items()}
+        results["groups"][g]["_pairs"] = len(rows)
+        results["per_pair"][g] = rows
+        log(f"{g}: {len(rows)} pairs, {time.perf_counter() - t0:.0f} s")
     return results
 
 
