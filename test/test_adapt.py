@@ -111,6 +111,7 @@ def test_pairs_layout_reads_images_only(pair_folder):
     assert left.shape == right.shape and left.dtype == np.uint8
 
 
+@pytest.mark.slow
 def test_train_from_bag_takes_a_folder_of_pairs(pair_folder, tmp_path, capsys):
     out = tmp_path / "o"
     rc = train_from_bag.cli([str(pair_folder), "--out", str(out), "--init", "scratch", *FAST,
@@ -145,6 +146,7 @@ def test_bad_folder_inputs_one_line(case, match, pair_folder, tmp_path, capsys):
     assert not (tmp_path / "o" / "adapted.pt").exists()
 
 
+@pytest.mark.slow
 def test_a_worse_adaptation_keeps_the_starting_weights(pair_folder, tmp_path, capsys):
     from cot_stereo_ros.models.checkpoint import default_checkpoint_path
 
@@ -179,6 +181,7 @@ def test_network_agreement_removes_gross_errors(street):
         proxy_labels(street.left, street.right, cfg)
 
 
+@pytest.mark.slow
 def test_an_unfinished_run_resumes_where_it_stopped(pair_folder, tmp_path, capsys):
     out = tmp_path / "o"
     argv = [str(pair_folder), "--out", str(out), "--init", "scratch", *FAST]

@@ -56,6 +56,7 @@ def test_cli_prints_table_writes_json_and_panels(folder, tmp_path, capsys):
     assert len(list((tmp_path / "p").glob("*.png"))) == 1
 
 
+@pytest.mark.slow
 def test_cli_subprocess_ok_and_bad_inputs(folder, tmp_path):
     def run(*args):
         return subprocess.run([sys.executable, "-m", "cot_stereo_ros.evaluate", *args], capture_output=True,

@@ -1,6 +1,8 @@
 """The core (everything outside cot_stereo_ros/ros/) never imports rclpy."""
 from __future__ import annotations
 
+import pytest
+
 import pkgutil
 import subprocess
 import sys
@@ -21,6 +23,7 @@ def _core_modules() -> list[str]:
     return names
 
 
+@pytest.mark.slow
 def test_core_modules_import_without_rclpy():
     modules = _core_modules()
     assert {"cot_stereo_ros.engine", "cot_stereo_ros.sync", "cot_stereo_ros.training.trainer"} <= set(modules)

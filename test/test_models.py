@@ -218,6 +218,7 @@ def _shift_batch(b, h, w, max_shift, g):
     return left, right, d.float().view(b, 1, 1, 1).expand(b, 1, h, w), valid
 
 
+@pytest.mark.slow
 def test_fast_wiring_reaches_subpixel_epe():
     """LEAStereo's run of the same check is bench/bench_wiring.py --clip 1.0 (about 1,000 steps,
     10+ minutes: too slow for the suite)."""

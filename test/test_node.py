@@ -557,6 +557,7 @@ def _publish_sample(h: Harness, stamp: int, sample) -> None:
     h.publish(stamp, sample.left, sample.right, rig=sample.rig)
 
 
+@pytest.mark.slow
 def test_values_with_a_trained_model(harness, trained):
     from cot_stereo_ros.engine import StereoEngine
 
@@ -586,6 +587,7 @@ def test_values_with_a_trained_model(harness, trained):
     assert occ[s.occ_left].mean() > occ[~s.occ_left].mean()
 
 
+@pytest.mark.slow
 def test_executable_answers_over_dds(ros_context, trained, tmp_path):
     """``disparity_node`` as a separate process (same ROS_DOMAIN_ID) serves a pair and exits on SIGINT."""
     import os

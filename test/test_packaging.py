@@ -52,6 +52,7 @@ def test_colcon_build_installs_executable_resolvable_like_ros2_run(tmp_path):
     assert str(site) in where
 
 
+@pytest.mark.slow
 def test_pip_install_into_fresh_venv_exposes_script(tmp_path):
     """A plain pip install builds the package in isolation and installs the console script.
 

@@ -50,6 +50,7 @@ def assert_one_line_error(rc, err, match):
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_end_to_end_writes_checkpoint_the_engine_loads(trained, tiny_bag):
     from cot_stereo_ros.data.bags import extract_pairs
     from cot_stereo_ros.engine import StereoEngine

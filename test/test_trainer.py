@@ -45,6 +45,7 @@ def _fixed_loss(model, ds) -> float:
     return float(terms[0]["loss"])
 
 
+@pytest.mark.slow
 def test_short_coteach_run_lowers_loss_and_epe(tmp_path):
     from cot_stereo_ros.models import build_model
 
@@ -70,6 +71,7 @@ def _weights(path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
 
 
+@pytest.mark.slow
 def test_stopped_run_resumes_with_same_step_threshold_and_lr(tmp_path):
     ds = LayeredPairs(16)
     common = ["schedule.steps=10", "schedule.threshold_unit=step", "schedule.tk_fraction=0.8", "checkpoint.every=3"]
@@ -93,6 +95,7 @@ def test_stopped_run_resumes_with_same_step_threshold_and_lr(tmp_path):
     assert [int(r["step"]) for r in csv.DictReader(open(tmp_path / "part" / "metrics.csv"))] == list(range(1, 11))
 
 
+@pytest.mark.slow
 def test_weight_average_is_saved_and_resumes(tmp_path):
     ds, d = LayeredPairs(16), 0.5
     plain = [_weights(trainer.train(tiny_cfg("schedule.steps=3", f"budget.steps={k}"), ds, out_dir=tmp_path / f"p{k}").checkpoint)
@@ -151,6 +154,7 @@ def test_setup_errors_are_one_clear_error(tmp_path):
         trainer.train(cfg, LayeredPairs(8), out_dir=tmp_path)
 
 
+@pytest.mark.slow
 def test_cli_trains_on_synthetic_scenes_with_worker_processes(tmp_path, capsys):
     from cot_stereo_ros.train import main
 
@@ -187,6 +191,7 @@ open(os.path.join({out!r}, "rank%s.sha" % os.environ["RANK"]), "w").write(h.hexd
 """
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_under_torchrun_end_with_identical_weights(tmp_path):
     script = tmp_path / "ddp_run.py"
     script.write_text(DDP_SCRIPT.format(test_dir=str(Path(__file__).parent), out=str(tmp_path)))
