@@ -8,7 +8,9 @@ Cases (``--cases``):
 - ``tta-<group>``: test-time adaptation: adapt on a real set's images (``kitti2012``, ``eth3d``,
   ``middlebury2014Q``), score the same scenes;
 - ``gen-<group>``: generalisation: adapt on half the scenes of a set (``eth3d``,
-  ``middlebury2014Q``: the split below), score the other half.
+  ``middlebury2014Q``: the split below), score the other half;
+- ``table1-<row>``: the driving case with the paper's own recipe (co-teaching, L_ph + L_sm + L_da,
+  range-map occlusion, no proxy labels, no prior) and one row (a)-(g) of its Table 1.
 
 Each case runs the real CLI (``python -m cot_stereo_ros.train_from_bag``, its defaults unless
 ``--set``/``--tfb`` say otherwise), then ``bench_real`` scores the starting and the adapted network
@@ -41,6 +43,17 @@ SPLITS = {  # generalisation: adapt on the first list, score the second (scene f
     "middlebury2014Q": (["Adirondack", "ArtL", "Jadeplant", "Pipes"], ["Recycle", "Shelves", "Vintage"]),
 }
 SCORE = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
+PAPER = ("--set train.coteach.mode=coteach --set train.coteach.smoothness=true --set train.coteach.augmentation=true "
+         "--set train.coteach.l3=0 --set train.coteach.proxy=0 --set train.coteach.occlusion=range")
+TABLE1 = {  # the paper's Table 1 rows on the real drive, from its full recipe (PAPER): Swap, DT, L_ph, L_sm, L_da
+    "a": "--set train.coteach.swap=false --set train.coteach.dynamic_threshold=false",
+    "b": "--set train.coteach.dynamic_threshold=false",
+    "c": "--set train.coteach.swap=false",
+    "d": "--set train.coteach.smoothness=false --set train.coteach.augmentation=false",
+    "e": "--set train.coteach.augmentation=false",
+    "f": "--set train.coteach.smoothness=false",
+    "g": "",
+}
 
 
 def subset(root: Path, scenes: list[str], where: Path) -> Path:
@@ -80,7 +93,12 @@ def main(argv: list[str] | None = None) -> int:
         motorcycle = bench_real.group_folder(args.data, "motorcycle", scratch)
         for case in [c for c in args.cases.split(",") if c]:
             out = args.out / case
-            if case == "driving":
+            if case.startswith("table1-"):  # the driving case with one row of the paper's Table 1
+                row = case.split("-", 1)[1]
+                args_row = argparse.Namespace(**{**vars(args), "tfb": f"{PAPER} {TABLE1[row]} {args.tfb}"})
+                report = adapt([args.data / "kitti_raw_0001_drive"], out, args_row)
+                score = {"kitti2012": real / "kitti2012"}
+            elif case == "driving":
                 report = adapt([args.data / "kitti_raw_0001_drive"], out, args)
                 score = {g: (motorcycle if g == "motorcycle" else real / g) for g in SCORE}
             elif case.startswith("tta-"):
