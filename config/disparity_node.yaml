@@ -4,6 +4,8 @@
 disparity_node:
   ros__parameters:
     # --- model (read-only: fixed at start-up) ---
+    profile: accurate         # accurate | balanced | realtime: sets scale, precision, fill_inconsistent and
+                              # occlusion.method together (README "Profiles"); each of them given with -p overrides it
     checkpoint: ""            # "" = the shipped weights
     backend: torch            # torch | onnxruntime
     onnx_path: ""             # onnxruntime: an exported .onnx; "" = export on first use per image size

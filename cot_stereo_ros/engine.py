@@ -326,6 +326,20 @@ class StereoEngine:
                 return self.model(left, right).float()
         return self.model(left, right)
 
+    def calibrate_scale(self, left: np.ndarray, right: np.ndarray, runs: int = 3) -> tuple[float, dict[str, Any]]:
+        """Set ``scale`` to the largest of ``profiles.REALTIME_SCALES`` at which one view of this pair
+        takes no longer than OpenCV SGBM on it (the realtime profile); returns (scale, timings)."""
+        from .baselines import sgbm_disparity
+        from .profiles import pick_realtime_scale
+
+        def network(scale: float) -> None:
+            self.scale = float(scale)
+            self.infer(left, right, occlusion=False)
+
+        scale, timing = pick_realtime_scale(network, lambda: sgbm_disparity(left, right), runs=runs)
+        self.scale = float(scale)
+        return scale, timing
+
     def infer(self, left: np.ndarray, right: np.ndarray, occlusion: bool | None = None) -> StereoOutput:
         """Disparity (and occlusion unless disabled) of a pair or a batch of pairs.
 

@@ -29,6 +29,7 @@ from cot_stereo_ros.data.readers import StereoPair, open_folder
 from cot_stereo_ros.fileio import atomic_write
 from cot_stereo_ros.metrics import combine, disparity_metrics, kitti_fill, occlusion_metrics
 from cot_stereo_ros.outputs import colorize_disparity
+from cot_stereo_ros.profiles import PROFILES, resolve_profile
 
 METHODS = ("model", "sgbm", "bm")
 COLUMNS = (  # (key, header, format)
@@ -61,11 +62,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-pairs", type=int, default=None, help="evaluate at most N pairs")
     p.add_argument("--device", default="cpu", help="inference device for the network (cpu, cuda)")
     p.add_argument("--num-disp", type=int, default=128, help="disparity range of the baselines (default 128)")
-    p.add_argument("--scale", type=float, default=1.0,
-                   help="run the network on images resized by this factor in (0, 1] (disparity scored at full size)")
-    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
-                   help="the network's arithmetic (StereoEngine precision; bf16 needs AVX512-BF16/AMX or CUDA)")
-    p.add_argument("--fill-inconsistent", action="store_true",
+    p.add_argument("--profile", choices=PROFILES, default=None,
+                   help="score what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
+                        "--precision and --fill-inconsistent given explicitly override it (default: the network alone)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="run the network on images resized by this factor in (0, 1] (disparity scored at full size; "
+                        "default 1, or the profile's)")
+    p.add_argument("--precision", default=None, choices=("auto", "fp32", "bf16", "fp16"),
+                   help="the network's arithmetic (StereoEngine precision; bf16 needs AVX512-BF16/AMX or CUDA; "
+                        "default auto, or the profile's)")
+    p.add_argument("--fill-inconsistent", action="store_true", default=None,
                    help="fill pixels that fail the left-right check with their background neighbour, to score "
                         "what disparity_node publishes by default (off: the network alone)")
     p.add_argument("--lr-blend", type=float, default=None,
@@ -74,9 +80,10 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
+def _model_method(checkpoint: str | None, device: str, scale: float | str = 1.0,
                   fill_inconsistent: bool = False,
-                  lr_blend: float | None = None, precision: str = "auto") -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
+                  lr_blend: float | None = None, precision: str = "auto",
+                  occlusion: str = "range") -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
     try:
         from cot_stereo_ros.engine import StereoEngine
     except ImportError as exc:
@@ -93,12 +100,16 @@ def _model_method(checkpoint: str | None, device: str, scale: float = 1.0,
             raise EvaluateError(f"--checkpoint {path}: no such file")
     blend = {} if lr_blend is None else {"lr_blend": lr_blend}
     try:
-        engine = StereoEngine(checkpoint=str(path), device=device, scale=scale, fill_inconsistent=fill_inconsistent,
-                              precision=precision, **blend)
+        engine = StereoEngine(checkpoint=str(path), device=device, scale=1.0 if scale == "auto" else scale,
+                              fill_inconsistent=fill_inconsistent, precision=precision, occlusion=occlusion, **blend)
     except ValueError as exc:
         raise EvaluateError(str(exc)) from None
+    pending = [scale == "auto"]
 
     def run(pair: StereoPair) -> tuple[np.ndarray, np.ndarray | None]:
+        if pending[0]:  # profile realtime: measured on the first pair, as the node does on its first frame
+            pending[0] = False
+            engine.calibrate_scale(pair.left, pair.right)
         out = engine.infer(pair.left, pair.right)
         occ = getattr(out, "occlusion", None)
         return np.asarray(out.disparity, np.float32), (None if occ is None else np.asarray(occ, np.float32))
@@ -180,22 +191,35 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: str | None = None,
              layout: str | None = None, max_pairs: int | None = None, panels: str | Path | None = None,
              device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print,
-             scale: float = 1.0, fill_inconsistent: bool = False, lr_blend: float | None = None,
-             precision: str = "auto") -> dict[str, Any]:
+             scale: float | None = None, fill_inconsistent: bool | None = None, lr_blend: float | None = None,
+             precision: str | None = None, profile: str | None = None) -> dict[str, Any]:
     """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}.
     ``scale``, ``fill_inconsistent``, ``lr_blend``, ``precision``: the network's inference options (see ``StereoEngine``;
-    None: its default)."""
+    None: its default, or ``profile``'s: ``profiles.resolve_profile``, the explicit ones on top)."""
+    occlusion = "range"
+    if profile is not None:
+        try:
+            res = resolve_profile(profile, {"scale": scale, "precision": precision,
+                                            "fill_inconsistent": fill_inconsistent}, device=device)
+        except ValueError as exc:
+            raise EvaluateError(str(exc)) from None
+        log(res.summary())
+        scale, precision = res.settings["scale"], res.settings["precision"]
+        fill_inconsistent, occlusion = res.settings["fill_inconsistent"], res.settings["occlusion"]
+    scale = 1.0 if scale is None else scale
+    precision = "auto" if precision is None else precision
+    fill_inconsistent = bool(fill_inconsistent)
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise EvaluateError(f"unknown method(s) {', '.join(unknown) or '(none given)'} (known: {', '.join(METHODS)})")
     if max_pairs is not None and max_pairs < 1:
         raise EvaluateError(f"--max-pairs must be >= 1, got {max_pairs}")
-    if not 0.0 < scale <= 1.0:
+    if scale != "auto" and not 0.0 < scale <= 1.0:
         raise EvaluateError(f"--scale must be in (0, 1], got {scale}")
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")
-    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend, precision) if m == "model"
+    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend, precision, occlusion) if m == "model"
                    else _baseline_method(m, num_disp)) for m in methods}
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
     per_pair = []
@@ -226,7 +250,9 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     if n == 0:
         raise EvaluateError(f"{dataset}: no pair with ground truth")
     log(f"{reader.layout}: {n} pair(s) from {dataset}")
-    return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "scale": scale,
+    engine = getattr(runners.get("model"), "engine", None)
+    return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "profile": profile,
+            "scale": engine.scale if engine is not None else scale,
             "fill_inconsistent": fill_inconsistent, "lr_blend": _effective_blend(runners),
             "precision": getattr(getattr(runners.get("model"), "engine", None), "precision", None),
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
@@ -250,7 +276,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     res = evaluate(args.dataset, methods, args.checkpoint, args.layout, args.max_pairs, args.panels, args.device,
                    args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale,
-                   fill_inconsistent=args.fill_inconsistent, lr_blend=args.lr_blend, precision=args.precision)
+                   fill_inconsistent=args.fill_inconsistent, lr_blend=args.lr_blend, precision=args.precision,
+                   profile=args.profile)
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:

@@ -125,3 +125,21 @@ def test_fill_and_blend_are_recorded_and_a_bad_blend_is_one_clear_error(folder, 
     assert filled["methods"]["model"]["epe_all"] != left_only["methods"]["model"]["epe_all"]
     with pytest.raises(ValueError, match="lr_blend must be"):
         evaluate(folder, ["model"], checkpoint=ckpt, fill_inconsistent=True, lr_blend=1.5, log=lambda s: None)
+
+
+def test_profiles_score_what_the_node_would_publish(folder, tmp_path):
+    from cot_stereo_ros.models import build_model
+    from cot_stereo_ros.models.checkpoint import save_checkpoint
+    from cot_stereo_ros.profiles import REALTIME_SCALES
+
+    ckpt = str(save_checkpoint(tmp_path / "tiny.pt", build_model("fast", max_disp=32)))
+    said = []
+    rt = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=said.append, profile="realtime")
+    assert rt["profile"] == "realtime" and rt["scale"] in REALTIME_SCALES and rt["lr_blend"] is None
+    assert any(s.startswith("profile realtime: scale auto") for s in said)
+    fixed = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, profile="realtime", scale=0.6)
+    assert fixed["scale"] == 0.6
+    acc = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, profile="accurate")
+    assert acc["fill_inconsistent"] and acc["scale"] == 1.0
+    with pytest.raises(ValueError, match="accurate, balanced, realtime"):
+        evaluate(folder, ["model"], checkpoint=ckpt, log=lambda s: None, profile="quick")

@@ -47,6 +47,7 @@ from cot_stereo_ros.codec import CodecError, decode_any
 from cot_stereo_ros.config import ConfigError, config_path, load_yaml
 from cot_stereo_ros.geometry import GeometryError, StereoRig
 from cot_stereo_ros.outputs import OUTPUTS, OutputError, OutputOptions, compute_outputs
+from cot_stereo_ros.profiles import PROFILES, Resolved, resolve_profile
 from cot_stereo_ros.ros.messages import to_messages
 from cot_stereo_ros.sync import LatestSlot, MatchedSet, StereoSynchronizer, stamp_to_ns
 
@@ -69,6 +70,10 @@ class _Spec:
 
 
 PARAMS: dict[str, _Spec] = {
+    "profile": _Spec("accurate (the defaults below) | balanced (scale 0.8, fastest precision) | realtime (one view, "
+                     "no fill or occlusion, fastest precision, the scale that meets SGBM's time on the first frame); "
+                     "scale, precision, fill_inconsistent and occlusion.method given explicitly override it", True,
+                     PROFILES),
     "checkpoint": _Spec("model checkpoint (.pt); empty = the shipped weights", True),
     "backend": _Spec("inference backend", True, ("torch", "onnxruntime")),
     "onnx_path": _Spec("backend onnxruntime: an exported .onnx of the checkpoint (export_onnx); empty = "
@@ -232,6 +237,8 @@ class DisparityNode(Node):
             except Exception as exc:  # InvalidParameterValueException, type mismatch of an override
                 raise NodeConfigError(f"parameter {name}: {exc}".splitlines()[0]) from None
         self._warn_unknown_overrides()
+        self._profile = self._resolve_profile()
+        self._scale_pending = self._profile.settings["scale"] == "auto" and engine is None
         p = self._param
         self._sync = StereoSynchronizer(("left", "right"), "approximate" if p("approximate_sync") else "exact",
                                         p("approximate_sync_tolerance_seconds"), p("queue_size"))
@@ -280,6 +287,14 @@ class DisparityNode(Node):
             self.get_logger().warning(f"ignoring unknown parameter(s) {', '.join(unknown)}: disparity_node has no such "
                                       "parameter (typo? `ros2 param list /disparity_node` shows them all)")
 
+    def _resolve_profile(self) -> Resolved:
+        """``profile`` with the start-up overrides of the four settings it sets on top."""
+        p = self._param
+        names = {"scale": "scale", "precision": "precision", "fill_inconsistent": "fill_inconsistent",
+                 "occlusion": "occlusion.method"}
+        explicit = {k: p(n) for k, n in names.items() if n in self._parameter_overrides}
+        return resolve_profile(p("profile"), explicit, device=p("device"))
+
     def _param(self, name: str) -> Any:
         return self.get_parameter(name).value
 
@@ -310,7 +325,7 @@ class DisparityNode(Node):
             point_cloud_rgb=p("point_cloud.rgb"),
         )
         outputs = frozenset(n for n in OUTPUTS if p(f"outputs.{n}"))
-        if p("occlusion.method") == "none":
+        if self._profile.settings["occlusion"] == "none":
             outputs -= {"occlusion"}
         return Settings(outputs=outputs, lazy=p("lazy"), options=options, throttle=p("warn_throttle_seconds"))
 
@@ -318,11 +333,13 @@ class DisparityNode(Node):
         from cot_stereo_ros.engine import StereoEngine  # torch is imported only now
 
         p = self._param
+        s = self._profile.settings
         try:
             return StereoEngine(checkpoint=p("checkpoint") or None, backend=p("backend"), device=p("device"),
-                                threads=p("threads") or None, scale=p("scale"), occlusion=p("occlusion.method"),
-                                onnx_path=p("onnx_path") or None, fill_inconsistent=p("fill_inconsistent"),
-                                lr_blend=p("lr_blend"), precision=p("precision"))
+                                threads=p("threads") or None, scale=1.0 if s["scale"] == "auto" else s["scale"],
+                                occlusion=s["occlusion"], onnx_path=p("onnx_path") or None,
+                                fill_inconsistent=s["fill_inconsistent"], lr_blend=p("lr_blend"),
+                                precision=s["precision"])
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None
@@ -334,7 +351,7 @@ class DisparityNode(Node):
         sync = self._sync
         sync_txt = f"{sync.mode}" + (f" (tolerance {sync.tolerance:g} s)" if sync.mode == "approximate" else "")
         outs = ", ".join(self.publishers_by_output[n].topic_name for n in OUTPUTS if n in self._settings.outputs)
-        return (f"disparity_node ready: model {model}; disparity range {self._settings.options.disparity_range:g} px; "
+        return (f"disparity_node ready: {self._profile.summary()}; model {model}; disparity range {self._settings.options.disparity_range:g} px; "
                 f"inputs {self.input_topics['left_image']}, {self.input_topics['right_image']} "
                 f"({'CompressedImage' if self._compressed else 'Image'}), {self.input_topics['left_camera_info']}, "
                 f"{self.input_topics['right_camera_info']}; sync {sync_txt}, queue {sync.queue_size}; "
@@ -452,6 +469,14 @@ class DisparityNode(Node):
             if not wanted:
                 self._stats.add("idle")
                 return
+        if self._scale_pending:  # profile realtime: the scale that meets SGBM's time on this frame size
+            self._scale_pending = False
+            scale, timing = self.engine.calibrate_scale(left, right)
+            self._settings = self._read_settings()  # disparity range and delta_d follow the scale
+            settings = self._settings
+            self.get_logger().info(
+                f"profile realtime: scale {scale:g} on {left.shape[1]}x{left.shape[0]} frames (one view "
+                f"{1e3 * timing['network_s'][scale]:.0f} ms vs SGBM {1e3 * timing['sgbm_s']:.0f} ms, medians on this CPU)")
         need_occ = "occlusion" in wanted or settings.options.mask_occluded
         t0 = time.monotonic()
         if self._engine_takes_occlusion:

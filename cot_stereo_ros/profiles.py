@@ -1,0 +1,128 @@
+"""Inference profiles: one switch for the settings that trade accuracy for speed (torch-free).
+
+``profile`` sets four engine options together; any of them given explicitly (a ROS parameter
+passed at start-up, a CLI flag) overrides the profile's value:
+
+| profile | scale | precision | fill_inconsistent | occlusion |
+|---|---|---|---|---|
+| ``accurate`` (the defaults) | 1.0 | auto | true | range |
+| ``balanced`` | 0.8 | fastest | true | range |
+| ``realtime`` | auto | fastest | false | none |
+
+- *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
+  1.1-1.3x faster at the same accuracy, docs/BENCHMARKS.md), fp32 otherwise.
+- *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which the network's one-view
+  pass takes no longer than OpenCV SGBM on the same frame, measured once on the first frame
+  (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.
+
+The CPU capability check is injectable (``bf16=``) so tests cover machines with and without it.
+"""
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+PROFILES = ("accurate", "balanced", "realtime")
+KEYS = ("scale", "precision", "fill_inconsistent", "occlusion")
+REALTIME_SCALES = (1.0, 0.9, 0.8, 0.75, 0.7, 0.6, 0.5)
+_TABLE: dict[str, dict[str, Any]] = {
+    "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range"},
+    "balanced": {"scale": 0.8, "precision": "fastest", "fill_inconsistent": True, "occlusion": "range"},
+    "realtime": {"scale": "auto", "precision": "fastest", "fill_inconsistent": False, "occlusion": "none"},
+}
+
+
+class ProfileError(ValueError):
+    """An unknown profile."""
+
+
+def cpu_flags(path: str | Path = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo; empty where unreadable)."""
+    try:
+        for line in Path(path).read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def cpu_has_bf16(flags: Iterable[str] | None = None) -> bool:
+    """Native bfloat16 arithmetic (AVX512-BF16 or AMX-BF16)."""
+    f = cpu_flags() if flags is None else set(flags)
+    return bool(f & {"avx512_bf16", "amx_bf16"})
+
+
+def fastest_precision(device: str = "cpu", bf16: bool | None = None) -> tuple[str, str]:
+    """(precision, why) of the fastest arithmetic this device has at the network's accuracy."""
+    if str(device).startswith("cuda"):
+        return "fp16", "CUDA: fp16 autocast"
+    if cpu_has_bf16() if bf16 is None else bf16:
+        return "bf16", "the CPU has native bfloat16 (AVX512-BF16/AMX)"
+    return "fp32", "the CPU has no native bfloat16 (AVX512-BF16/AMX), so float32"
+
+
+@dataclass
+class Resolved:
+    """A profile's engine settings (``scale`` may be "auto": measure on the first frame) and why."""
+
+    profile: str
+    settings: dict[str, Any]
+    reasons: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        s = self.settings
+        return (f"profile {self.profile}: scale {s['scale']}, precision {s['precision']}, fill_inconsistent "
+                f"{str(s['fill_inconsistent']).lower()}, occlusion {s['occlusion']}" +
+                (f" ({'; '.join(self.reasons)})" if self.reasons else ""))
+
+
+def resolve_profile(profile: str, explicit: Mapping[str, Any] | None = None, device: str = "cpu",
+                    bf16: bool | None = None) -> Resolved:
+    """The settings of ``profile`` with the explicitly given ones (keys of :data:`KEYS`) on top."""
+    if profile not in PROFILES:
+        raise ProfileError(f"profile must be one of {', '.join(PROFILES)}, got {profile!r}")
+    settings = dict(_TABLE[profile])
+    reasons: list[str] = []
+    given = {k: v for k, v in (explicit or {}).items() if k in KEYS and v is not None}
+    if settings["precision"] == "fastest" and "precision" not in given:
+        settings["precision"], why = fastest_precision(device, bf16)
+        reasons.append(f"precision {settings['precision']}: {why}")
+    if settings["scale"] == "auto" and "scale" not in given:
+        reasons.append("scale: the largest at which one view takes no longer than SGBM, measured on the first frame")
+    for k, v in given.items():
+        if settings.get(k) != v:
+            reasons.append(f"{k} {v} given explicitly")
+        settings[k] = v
+    if settings["precision"] == "fastest":  # only when given as such
+        settings["precision"] = fastest_precision(device, bf16)[0]
+    return Resolved(profile, settings, reasons)
+
+
+def _median_time(fn: Callable[[], Any], runs: int) -> float:
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def pick_realtime_scale(run_network: Callable[[float], Any], run_sgbm: Callable[[], Any], runs: int = 3,
+                        scales: Iterable[float] = REALTIME_SCALES) -> tuple[float, dict[str, Any]]:
+    """The largest scale whose one-view pass (``run_network(scale)``) takes at most SGBM's time
+    (``run_sgbm()``), medians of ``runs`` after one warm-up each; the smallest scale if none does.
+    Returns (scale, {"sgbm_s": ..., "network_s": {scale: s}})."""
+    scales = sorted(scales, reverse=True)
+    run_sgbm()
+    sgbm = _median_time(run_sgbm, runs)
+    timings: dict[float, float] = {}
+    for s in scales:
+        run_network(s)
+        timings[s] = _median_time(lambda: run_network(s), runs)
+        if timings[s] <= sgbm:
+            return s, {"sgbm_s": sgbm, "network_s": timings}
+    return scales[-1], {"sgbm_s": sgbm, "network_s": timings}

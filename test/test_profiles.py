@@ -1,0 +1,81 @@
+"""Inference profiles: each resolves to the documented settings on CPUs with and without bf16,
+explicit settings override, bad values name what is accepted, and the realtime scale is measured."""
+from __future__ import annotations
+
+import pytest
+
+from cot_stereo_ros.profiles import (PROFILES, ProfileError, cpu_has_bf16, fastest_precision, pick_realtime_scale,
+                                     resolve_profile)
+
+DOC = {  # the table of cot_stereo_ros/profiles.py and the README
+    ("accurate", False): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range"},
+    ("accurate", True): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range"},
+    ("balanced", False): {"scale": 0.8, "precision": "fp32", "fill_inconsistent": True, "occlusion": "range"},
+    ("balanced", True): {"scale": 0.8, "precision": "bf16", "fill_inconsistent": True, "occlusion": "range"},
+    ("realtime", False): {"scale": "auto", "precision": "fp32", "fill_inconsistent": False, "occlusion": "none"},
+    ("realtime", True): {"scale": "auto", "precision": "bf16", "fill_inconsistent": False, "occlusion": "none"},
+}
+
+
+@pytest.mark.parametrize("profile,bf16", sorted(DOC))
+def test_each_profile_gives_the_documented_settings(profile, bf16):
+    assert resolve_profile(profile, bf16=bf16).settings == DOC[(profile, bf16)]
+
+
+def test_explicit_settings_override_the_profile():
+    r = resolve_profile("realtime", {"scale": 0.6, "fill_inconsistent": True, "precision": None}, bf16=True)
+    assert r.settings == {"scale": 0.6, "precision": "bf16", "fill_inconsistent": True, "occlusion": "none"}
+    assert any("scale 0.6 given explicitly" in x for x in r.reasons)
+    assert resolve_profile("balanced", {"precision": "fp32"}, bf16=True).settings["precision"] == "fp32"
+    assert resolve_profile("realtime", device="cuda:0").settings["precision"] == "fp16"
+
+
+def test_bad_profile_lists_what_is_accepted():
+    with pytest.raises(ProfileError, match="accurate, balanced, realtime"):
+        resolve_profile("fastest")
+    assert PROFILES == ("accurate", "balanced", "realtime")
+
+
+def test_cpu_capability_is_read_from_the_flags(tmp_path):
+    assert cpu_has_bf16({"avx2", "amx_bf16"}) and cpu_has_bf16({"avx512_bf16"}) and not cpu_has_bf16({"avx2", "fma"})
+    assert fastest_precision("cpu", bf16=False)[0] == "fp32" and fastest_precision("cpu", bf16=True)[0] == "bf16"
+
+
+def test_realtime_scale_is_the_largest_that_meets_sgbm():
+    import time
+
+    cost = {1.0: 0.012, 0.9: 0.010, 0.8: 0.007, 0.75: 0.006}
+    calls = []
+
+    def network(s):
+        calls.append(s)
+        time.sleep(cost.get(s, 0.001))
+
+    scale, timing = pick_realtime_scale(network, lambda: time.sleep(0.008), runs=2)
+    assert scale == 0.8 and set(timing["network_s"]) == {1.0, 0.9, 0.8} and 0.75 not in calls
+    slow, _ = pick_realtime_scale(lambda s: time.sleep(0.004), lambda: time.sleep(0.0), runs=1)
+    assert slow == 0.5  # nothing meets SGBM: the smallest scale
+
+
+def test_node_profile_parameter_resolves_with_explicit_overrides(ros_context):
+    pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+
+    from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError
+
+    class Engine:
+        model_name, max_disp, scale = "fake", 48, 1.0
+
+        def infer(self, left, right):
+            raise AssertionError("not called")
+
+    node = DisparityNode(engine=Engine(), context=ros_context, parameter_overrides=[
+        Parameter("profile", value="realtime"), Parameter("scale", value=0.7)])
+    try:
+        assert node._profile.settings["scale"] == 0.7 and node._profile.settings["occlusion"] == "none"
+        assert node._profile.settings["fill_inconsistent"] is False and "profile realtime" in node.summary()
+        assert "occlusion" not in node._settings.outputs
+    finally:
+        node.destroy_node()
+    with pytest.raises(NodeConfigError, match="accurate, balanced, realtime"):
+        DisparityNode(engine=Engine(), context=ros_context, parameter_overrides=[Parameter("profile", value="fast")])
