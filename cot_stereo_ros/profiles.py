@@ -102,27 +102,28 @@ def resolve_profile(profile: str, explicit: Mapping[str, Any] | None = None, dev
     return Resolved(profile, settings, reasons)
 
 
-def _median_time(fn: Callable[[], Any], runs: int) -> float:
+def _median_time(fn: Callable[[], Any], runs: int, timer: Callable[[], float]) -> float:
     times = []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0 = timer()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(timer() - t0)
     return statistics.median(times)
 
 
 def pick_realtime_scale(run_network: Callable[[float], Any], run_sgbm: Callable[[], Any], runs: int = 3,
-                        scales: Iterable[float] = REALTIME_SCALES) -> tuple[float, dict[str, Any]]:
+                        scales: Iterable[float] = REALTIME_SCALES,
+                        timer: Callable[[], float] = time.perf_counter) -> tuple[float, dict[str, Any]]:
     """The largest scale whose one-view pass (``run_network(scale)``) takes at most SGBM's time
     (``run_sgbm()``), medians of ``runs`` after one warm-up each; the smallest scale if none does.
     Returns (scale, {"sgbm_s": ..., "network_s": {scale: s}})."""
     scales = sorted(scales, reverse=True)
     run_sgbm()
-    sgbm = _median_time(run_sgbm, runs)
+    sgbm = _median_time(run_sgbm, runs, timer)
     timings: dict[float, float] = {}
     for s in scales:
         run_network(s)
-        timings[s] = _median_time(lambda: run_network(s), runs)
+        timings[s] = _median_time(lambda: run_network(s), runs, timer)
         if timings[s] <= sgbm:
             return s, {"sgbm_s": sgbm, "network_s": timings}
     return scales[-1], {"sgbm_s": sgbm, "network_s": timings}

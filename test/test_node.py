@@ -299,7 +299,8 @@ def test_precision_parameter_reaches_the_engine(ros_context):
     node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("precision", value=want)])
     try:
         assert node.engine.precision == want
-        assert (want in node.summary()) == (want == "bf16")  # describe() names a low precision
+        assert (want in node.engine.describe()) == (want == "bf16")  # describe() names a low precision
+        assert f"precision {want}" in node.summary()  # the profile line names the one in use
     finally:
         node.destroy_node()
 

@@ -42,19 +42,26 @@ def test_cpu_capability_is_read_from_the_flags(tmp_path):
 
 
 def test_realtime_scale_is_the_largest_that_meets_sgbm():
-    import time
-
+    """With a virtual clock: each call advances it by that call's cost (no real timing in tests)."""
+    clock = [0.0]
     cost = {1.0: 0.012, 0.9: 0.010, 0.8: 0.007, 0.75: 0.006}
     calls = []
 
     def network(s):
         calls.append(s)
-        time.sleep(cost.get(s, 0.001))
+        clock[0] += cost.get(s, 0.001)
 
-    scale, timing = pick_realtime_scale(network, lambda: time.sleep(0.008), runs=2)
+    def sgbm():
+        clock[0] += 0.008
+
+    scale, timing = pick_realtime_scale(network, sgbm, runs=2, timer=lambda: clock[0])
     assert scale == 0.8 and set(timing["network_s"]) == {1.0, 0.9, 0.8} and 0.75 not in calls
-    slow, _ = pick_realtime_scale(lambda s: time.sleep(0.004), lambda: time.sleep(0.0), runs=1)
-    assert slow == 0.5  # nothing meets SGBM: the smallest scale
+    assert timing["sgbm_s"] == pytest.approx(0.008) and timing["network_s"][0.8] == pytest.approx(0.007)
+
+    def slow(s):
+        clock[0] += 0.004
+
+    assert pick_realtime_scale(slow, lambda: None, runs=1, timer=lambda: clock[0])[0] == 0.5  # none meets SGBM
 
 
 def test_node_profile_parameter_resolves_with_explicit_overrides(ros_context):

@@ -351,7 +351,7 @@ class DisparityNode(Node):
         sync = self._sync
         sync_txt = f"{sync.mode}" + (f" (tolerance {sync.tolerance:g} s)" if sync.mode == "approximate" else "")
         outs = ", ".join(self.publishers_by_output[n].topic_name for n in OUTPUTS if n in self._settings.outputs)
-        return (f"disparity_node ready: {self._profile.summary()}; model {model}; disparity range {self._settings.options.disparity_range:g} px; "
+        return (f"disparity_node ready: model {model}; {self._profile.summary()}; disparity range {self._settings.options.disparity_range:g} px; "
                 f"inputs {self.input_topics['left_image']}, {self.input_topics['right_image']} "
                 f"({'CompressedImage' if self._compressed else 'Image'}), {self.input_topics['left_camera_info']}, "
                 f"{self.input_topics['right_camera_info']}; sync {sync_txt}, queue {sync.queue_size}; "
