@@ -122,7 +122,7 @@ def main() -> int:
         return 0
     print(f"{args.size} rgb8 pairs at {args.hz:g} Hz for {args.seconds:g} s, publisher and subscriber in two "
           f"processes on this host ({os.cpu_count()} CPUs)\n")
-    print("| QoS | DDS transport | pairs sent | left arrived | right arrived | arrived / sent |")
+    print("| QoS | DDS transport | pairs sent | left arrived | right arrived | fewer side arrived / sent |")
     print("|---|---|---|---|---|---|")
     for _ in range(args.repeat):
         for reliable in (True, False):
