@@ -198,3 +198,20 @@ def test_an_unfinished_run_resumes_where_it_stopped(pair_folder, tmp_path, capsy
     assert not json.loads((out / "report.json").read_text())["resumed"]
     assert train_from_bag.cli(argv + ["--resume"]) == 2
     assert "is complete" in capsys.readouterr().err
+
+
+def test_garbage_bag_folder_gives_one_short_printable_line(tmp_path, capsys):
+    """A folder of random files with a garbage metadata.yaml: one capped, printable error line."""
+    from cot_stereo_ros import infer_bag
+    from cot_stereo_ros.cli_common import MAX_ERROR_CHARS
+
+    bag = tmp_path / "garbage"
+    bag.mkdir()
+    rng = np.random.default_rng(0)
+    (bag / "metadata.yaml").write_bytes(rng.integers(0, 256, 12_000, dtype=np.uint8).tobytes())
+    (bag / "garbage_0.mcap").write_bytes(rng.integers(0, 256, 4_000, dtype=np.uint8).tobytes())
+    for entry, extra in ((train_from_bag.cli, ["--out", str(tmp_path / "o")]), (infer_bag.cli, ["--out", str(tmp_path / "o2")])):
+        assert entry([str(bag), *extra]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:"), lines
+        assert len(lines[0]) <= MAX_ERROR_CHARS + len("error: ") and lines[0].isprintable()
