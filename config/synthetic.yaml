@@ -39,6 +39,17 @@ scene:
   clutter: [2, 8]            # billboards and boxes on the sidewalks
   floating: [0, 4]           # randomly posed textured planes in the air (Scene Flow style)
   lane_markings_prob: 0.8
+family: street        # street (the driving world) | objects (Scene Flow-like: random objects at random poses)
+objects:              # the objects family (FlyingThings3D-like): every object a closed set of planes
+  count: [20, 50]            # objects per scene
+  max_disparity: 185.0       # nearest object at f * baseline / this (close range, up to the network's range)
+  far: 40.0                  # objects are placed (log-uniform depth) up to this distance
+  background_distance: [12.0, 80.0]   # a large slanted textured wall behind everything
+  floor_prob: 0.5            # a ground plane under the objects
+  size: [0.05, 0.4]          # object extent as a fraction of its depth (angular size)
+  kinds: {box: 0.35, plane: 0.25, prism: 0.25, rod: 0.15}   # rod: a thin long box; prism: an 8-sided cylinder
+  rod_thickness: [0.003, 0.015]  # fraction of depth
+  flat_prob: 0.25            # an object gets a flat, low-texture material
 domain: default       # which entry of `domains` is merged over the settings below
 domains:
   default: {}

@@ -268,3 +268,40 @@ def test_float32_inwards_bounds_compare_like_the_float64_ones():
     with np.errstate(over="ignore"):
         naive = lo.astype(np.float32)  # plain rounding does change comparisons: the test can fail
     assert not np.array_equal(x[None, :400] >= naive[:, None], x[None, :400].astype(np.float64) >= lo[:, None])
+
+
+# --- the objects family (Scene Flow-like) ---------------------------------------------------------
+OBJECTS = {"family": "objects"}
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_objects_family_truth_warps_and_occlusion_matches_a_left_right_check(seed):
+    """Every pair of the objects family: the true disparity warps the right image onto the left on
+    non-occluded pixels, and the occlusion mask is what a left-right check of the true disparities says."""
+    s = render_pair(seed, {**_with_noise(2.0), **OBJECTS})
+    vis = ~s.occ_left
+    err, wrong = _warp_error(s, s.disp_left)[vis].mean(), _warp_error(s, s.disp_left + 2.0)[vis].mean()
+    assert err < 1.6 * 2.0 and wrong > 2.0 * err, (err, wrong)
+    assert (s.disp_left > 0).all()  # a wall behind everything: truth on every pixel
+    assert s.disp_left.max() > 2 * s.disp_left.min()  # objects well in front of the wall
+    h, w = s.disp_left.shape
+    xs = np.arange(w)[None, :].repeat(h, 0)
+    xr = np.round(xs - s.disp_left).astype(int)
+    inside = (xr >= 0) & (xr < w)
+    dr = np.take_along_axis(s.disp_right, np.clip(xr, 0, w - 1), axis=1)
+    lr_fail = ~inside | (np.abs(dr - s.disp_left) > 1.0)
+    interior = np.ones_like(vis)
+    interior[:, :2] = interior[:, -2:] = False  # the pixel rounding of the check at the image border
+    agree = (lr_fail == s.occ_left)[interior].mean()
+    assert agree > 0.97, agree
+    assert 0.005 < s.occ_left.mean() < 0.5
+
+
+def test_objects_family_reaches_close_range_and_is_deterministic():
+    a, b = render_pair(5, {**SMALL, **OBJECTS}), render_pair(5, {**SMALL, **OBJECTS})
+    np.testing.assert_array_equal(a.left, b.left)
+    np.testing.assert_array_equal(a.disp_left, b.disp_left)
+    near = max(render_pair(s, {**SMALL, **OBJECTS}).disp_left.max() / 0.3 for s in range(6))
+    assert near > 100  # full-resolution disparities deep into the network's range
+    with pytest.raises(ConfigError, match="unknown synthetic family"):
+        render_pair(1, {**SMALL, "family": "forest"})

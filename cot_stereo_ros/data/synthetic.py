@@ -29,7 +29,7 @@ from cot_stereo_ros.data.textures import TextureBank, texture_bank
 from cot_stereo_ros.geometry import StereoRig
 
 __all__ = ["StereoSample", "Surface", "World", "render_pair", "render_drive", "render_surfaces",
-           "synthetic_config", "make_rig", "build_world"]
+           "synthetic_config", "make_rig", "build_world", "build_objects_world"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -384,6 +384,108 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
     return world, h
 
 
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random 3D rotation (from a random unit quaternion)."""
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _cuboid(b: "_Builder", centre: np.ndarray, R: np.ndarray, size: Sequence[float], cls: str, mat: dict) -> None:
+    """A box of ``size`` (along R's columns) centred at ``centre``: six closed faces, normals outward."""
+    half = np.asarray(size, np.float64) / 2
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        for sgn in (-1.0, 1.0):
+            n = sgn * R[:, k]
+            U, V = R[:, i], R[:, j]
+            if sgn < 0:  # keep (U, V, n) consistent for the texture only; geometry is the same either way
+                U = -U
+            origin = centre + n * half[k] - U * half[i] - V * half[j]
+            b.add(origin, U, V, (2 * half[i], 2 * half[j]), n, cls, mat, closed=True)
+
+
+def _prism(b: "_Builder", centre: np.ndarray, R: np.ndarray, radius: float, height: float, cls: str, mat: dict,
+           sides: int = 8) -> None:
+    """An upright (along R's third column) ``sides``-gon prism: side faces and two end caps."""
+    axis = R[:, 2]
+    side = 2 * radius * math.sin(math.pi / sides)
+    apothem = radius * math.cos(math.pi / sides)
+    for k in range(sides):
+        a = 2 * math.pi * (k + 0.5) / sides
+        n = math.cos(a) * R[:, 0] + math.sin(a) * R[:, 1]
+        t = -math.sin(a) * R[:, 0] + math.cos(a) * R[:, 1]
+        origin = centre + n * apothem - t * side / 2 - axis * height / 2
+        b.add(origin, t, axis, (side, height), n, cls, mat, closed=True)
+    for sgn in (-1.0, 1.0):  # caps: the inscribed ellipse of the polygon's bounding square (a close fit)
+        origin = centre + sgn * axis * height / 2 - R[:, 0] * apothem - R[:, 1] * apothem
+        b.add(origin, R[:, 0], R[:, 1], (2 * apothem, 2 * apothem), sgn * axis, cls, mat, shape="ellipse", closed=True)
+
+
+def build_objects_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig,
+                        bank: TextureBank | None = None) -> World:
+    """A Scene Flow-like scene: random boxes, thin rods, prisms and slanted planes at random poses
+    and depths (close range, large disparities) before a slanted textured wall, optionally over a
+    floor; photo, procedural and flat materials. Every surface is planar, so truth stays exact."""
+    bank = bank or texture_bank(int(cfg["texture_size"]))
+    oc = cfg["objects"]
+    b = _Builder(rng, cfg, bank)
+    f_full, B = float(cfg["rig"]["f"]), float(cfg["rig"]["baseline"])
+    W, H = float(cfg["rig"]["width"]), float(cfg["rig"]["height"])
+    z_min = f_full * B / float(oc["max_disparity"]) * 1.02
+    far = float(oc["far"])
+    D = _uni(rng, oc["background_distance"])
+    half_w, half_h = 0.75 * W / f_full * D, 0.75 * H / f_full * D
+    n = _unit([rng.normal(0, 0.25), rng.normal(0, 0.15), -1.0])
+    U = _unit(np.cross([0.0, 1.0, 0.0], n))
+    V = np.cross(n, U)
+    wall_mat = b.material(str(rng.choice(["building", "clutter", "floating"])))
+    b.add(np.array([0.0, 0.0, D]) - U * half_w * 1.3 - V * half_h * 1.3, U, V, (2.6 * half_w, 2.6 * half_h), n,
+          "building", wall_mat)
+    if rng.random() < float(oc["floor_prob"]):
+        y = _uni(rng, [1.0, 3.0])
+        b.add([-3 * half_w, y, 0.5], [1.0, 0, 0], [0, 0, 1.0], (6 * half_w, D * 1.5), [0, -1.0, 0], "road")
+    kinds = list(oc["kinds"])
+    probs = np.asarray([float(oc["kinds"][k]) for k in kinds])
+    for _ in range(_int(rng, oc["count"])):
+        z = _loguni(rng, z_min, min(far, 0.9 * D))
+        px, py = rng.uniform(-0.1, 1.1) * W, rng.uniform(-0.1, 1.1) * H
+        centre = np.array([(px - W / 2) * z / f_full, (py - H / 2) * z / f_full, z])
+        cls = str(rng.choice(["clutter", "floating", "building", "vehicle"]))
+        mat = b.material(cls)
+        if rng.random() < float(oc["flat_prob"]):
+            mat["texture"] = bank.matching("proc:flat")[0] if bank.matching("proc:flat") else mat["texture"]
+        kind = kinds[int(rng.choice(len(kinds), p=probs / probs.sum()))]
+        ext = z * _uni(rng, oc["size"])
+        R = _random_rotation(rng)
+        if kind == "box":
+            size = ext * rng.uniform(0.3, 1.0, 3)
+            centre[2] = max(centre[2], z_min + np.linalg.norm(size) / 2)
+            _cuboid(b, centre, R, size, cls, mat)
+        elif kind == "rod":
+            t = z * _uni(rng, oc["rod_thickness"])
+            size = (t, t, ext * rng.uniform(1.5, 4.0))
+            centre[2] = max(centre[2], z_min + size[2] / 2)
+            _cuboid(b, centre, R, size, cls, mat)
+        elif kind == "prism":
+            r, hgt = ext * rng.uniform(0.2, 0.5), ext * rng.uniform(0.4, 1.2)
+            centre[2] = max(centre[2], z_min + math.hypot(r, hgt / 2))
+            _prism(b, centre, R, r, hgt, cls, mat)
+        else:  # a slanted plane, its lit side towards the cameras
+            nrm = _unit([rng.normal(0, 0.6), rng.normal(0, 0.6), -1.0])
+            Up = _unit(np.cross(nrm, rng.normal(size=3)))
+            Vp = np.cross(nrm, Up)
+            wq, hq = ext * rng.uniform(0.4, 1.5), ext * rng.uniform(0.4, 1.5)
+            centre[2] = max(centre[2], z_min + math.hypot(wq, hq) / 2)
+            b.add(centre - Up * wq / 2 - Vp * hq / 2, Up, Vp, (wq, hq), nrm, cls, mat,
+                  shape=str(rng.choice(["rect", "ellipse"])))
+    app = cfg["appearance"]
+    return World(b.surfaces, np.asarray(app["sky_top"], np.float32), np.asarray(app["sky_horizon"], np.float32),
+                 "", 0.0, (b.light * (b.ambient + b.sun_int)).astype(np.float32))
+
+
 # --------------------------------------------------------------------------------------------
 # Rendering
 # --------------------------------------------------------------------------------------------
@@ -426,6 +528,14 @@ def render_pair(seed: int, cfg: Mapping[str, Any] | None = None, domain: str | N
     cfg = synthetic_config(cfg, domain)
     rig = make_rig(cfg)
     rng = np.random.default_rng([int(seed), 0])
+    family = cfg.get("family", "street")
+    if family == "objects":
+        world = build_objects_world(rng, cfg, rig)
+        cams = _draw_cameras(rng, cfg)
+        return _frame_sample(world, rig, cams, np.eye(3), np.zeros(3), 0.0, np.random.default_rng([int(seed), 1]), cfg,
+                             int(seed), 0)
+    if family != "street":
+        raise ConfigError(f"unknown synthetic family {family!r} (known: street, objects)")
     world, h = build_world(rng, cfg, rig)
     cams = _draw_cameras(rng, cfg)
     c = cfg["camera"]
@@ -467,7 +577,7 @@ def render_drive(n_frames: int, seed: int, cfg: Mapping[str, Any] | None = None,
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m cot_stereo_ros.data.synthetic OUT_DIR [--pairs N] [--seed S] [--scale F]
-    [--domain D] [--drive]``: write scenes (or one drive) as a synthetic dataset folder."""
+    [--domain D] [--drive] [--family street|objects]``: write scenes (or one drive) as a synthetic dataset folder."""
     import argparse
     from pathlib import Path
 
@@ -481,13 +591,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scale", type=float, default=1.0, help="render_scale (1.0 = 1242x375)")
     p.add_argument("--domain", default=None, help="domain preset (default, shifted)")
     p.add_argument("--drive", action="store_true", help="consecutive frames of one drive instead of independent scenes")
+    p.add_argument("--family", choices=("street", "objects"), default=None,
+                   help="scene family: street (the driving world, default) or objects (Scene Flow-like random objects)")
     a = p.parse_args(argv)
     out = Path(a.out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"{out}: already exists and is not an empty folder")
     if a.pairs < 1:
         raise ConfigError(f"--pairs must be >= 1, got {a.pairs}")
-    cfg = {"render_scale": a.scale}
+    cfg = {"render_scale": a.scale, **({"family": a.family} if a.family else {})}
+    if a.drive and a.family == "objects":
+        raise ConfigError("--drive renders the street family only")
     make_rig(synthetic_config(cfg, a.domain))  # bad settings fail before anything is written
     samples = (render_drive(a.pairs, a.seed, cfg, a.domain) if a.drive
                else (render_pair(a.seed + i, cfg, a.domain) for i in range(a.pairs)))
