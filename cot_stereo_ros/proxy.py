@@ -137,15 +137,38 @@ class ProxyLabelDataset(Dataset):
         inner = getattr(self.base, "describe", None)
         return f"{inner() if callable(inner) else type(self.base).__name__} + SGBM proxy labels"
 
-    def __getitem__(self, i: int) -> dict:
-        sample = dict(self.base[i])
+    def precompute(self, progress: bool = False) -> dict[str, float]:
+        """Label every pair now (so training steps, and the timing of a few, do not pay for it);
+        returns {"pairs", "labelled_fraction", "seconds"}."""
+        import time
+
+        t0 = time.monotonic()
+        items = range(len(self))
+        if progress:
+            from tqdm import tqdm
+
+            items = tqdm(items, desc="proxy labels", unit="pair")
+        kept = total = 0
+        for i in items:
+            valid = self._label(i)[1]
+            kept += int(valid.sum())
+            total += valid.numel()
+        return {"pairs": len(self), "labelled_fraction": kept / max(total, 1), "seconds": time.monotonic() - t0}
+
+    def _label(self, i: int, sample: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if i not in self._labels:
+            sample = self.base[i] if sample is None else sample
             d, ok = proxy_labels(_uint8(sample["left"]), _uint8(sample["right"]), self.cfg, self.reference)
             self._labels[i] = (torch.from_numpy(d)[None], torch.from_numpy(ok)[None])
+        return self._labels[i]
+
+    def __getitem__(self, i: int) -> dict:
+        sample = dict(self.base[i])
+        label = self._label(i, sample)
         if self.as_truth:  # sparse targets of a supervised run (real pairs beside synthetic ones)
-            sample["disp"], sample["valid"] = self._labels[i]
+            sample["disp"], sample["valid"] = label
         else:
-            sample["proxy"], sample["proxy_valid"] = self._labels[i]
+            sample["proxy"], sample["proxy_valid"] = label
         return sample
 
 

@@ -387,6 +387,26 @@ def pair_folders(inputs: Sequence[str]) -> list[Path] | None:
     return paths
 
 
+def proxy_dataset(train_set, tcfg: dict[str, Any], init: Path | None, say, progress: bool):
+    """``train_set`` with its SGBM proxy labels computed now (``coteach.proxy``); the agreement test,
+    when on, compares with the starting network."""
+    from cot_stereo_ros.proxy import ProxyLabelDataset, ProxyConfig, network_reference
+
+    pcfg = ProxyConfig.from_dict(tcfg.get("proxy"))
+    reference = None
+    if pcfg.agree_network is not None:
+        if init is None:
+            raise AdaptError("proxy.agree_network needs starting weights (not --init scratch)")
+        from cot_stereo_ros.models import load_checkpoint
+
+        reference = network_reference(load_checkpoint(init)[0])
+    ds = ProxyLabelDataset(train_set, pcfg, reference)
+    info = ds.precompute(progress)
+    say(f"proxy labels: {info['pairs']} pairs, {100 * info['labelled_fraction']:.0f} % of pixels labelled by "
+        f"confident SGBM matches ({_fmt_time(info['seconds'])})")
+    return ds
+
+
 def interrupted_run(train_dir: Path, args: argparse.Namespace, say) -> int | None:
     """The total steps of an unfinished run in ``train_dir`` to resume (killed, Ctrl-C, budget), or
     None to start fresh: a finished run, no run, or ``--restart``. ``--resume`` insists on one."""
@@ -477,6 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cot_stereo_ros.training.trainer import train
 
     train_set = BagPairDataset(cache, train_idx)
+    if float(tcfg["coteach"].get("proxy") or 0) > 0:  # label once, before the step timing and the run
+        train_set = proxy_dataset(train_set, tcfg, init, say, progress)
     budget = float(cfg["time_budget_s"]) if cfg.get("time_budget_s") else None
     resume = interrupted_run(out / "train", args, say)
     steps = resume if resume else plan_steps(cfg, tcfg, train_set, init, out, budget, say)

@@ -512,6 +512,8 @@ def _with_proxy_labels(train_set: Dataset, proxy_cfg: Mapping[str, Any] | None, 
     saved one, so the labels stay the same)."""
     from cot_stereo_ros.proxy import ProxyConfig, ProxyLabelDataset, network_reference
 
+    if isinstance(train_set, ProxyLabelDataset) and not train_set.as_truth:  # labelled by the caller already
+        return train_set, None
     try:
         pcfg = ProxyConfig.from_dict(proxy_cfg)
     except ValueError as exc:
