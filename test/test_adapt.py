@@ -118,6 +118,7 @@ def test_train_from_bag_takes_a_folder_of_pairs(pair_folder, tmp_path, capsys):
                              "--set", "train.coteach.proxy=1.0"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
+    assert "proxy labels: 4 pairs" in cap.out  # labelled once, before the step timing
     report = json.loads((out / "report.json").read_text())
     assert report["pairs"] == {"total": 6, "train": 4, "held_out": 2, "evaluated": 2}
     assert report["check"]["verdict"] in ("better", "worse") and (out / "adapted.pt").is_file()
