@@ -31,8 +31,8 @@ steps: auto             # optimiser steps; auto: as many as fit in time_budget_s
                         # 3-step calibration run on this machine (printed), between min_steps and max_steps
 time_budget_s: 900      # training time budget (15 min); training also stops when it runs out
 min_steps: 1
-max_steps: 500          # measured up to 495 steps from the shipped weights (docs/BENCHMARKS.md, "occluded-pixel
-                        # prior"); with --init scratch give --steps N (thousands) or --set max_steps=N
+max_steps: 3000         # a cap on what --time-budget allows; 15 min on 2 cores run 600-800 co-teaching steps
+                        # (docs/BENCHMARKS.md, "Adaptation on real images"); with --init scratch give --steps N
 train:                  # overrides of config/train.yaml (schedule.steps / budget.time_s come from above)
   coteach:              # co-teaching of A and B (swap, dynamic threshold) on L_ph: chosen by experiment, see
     smoothness: false   # docs/BENCHMARKS.md "Adaptation": from pretrained weights L_sm and L_da (above all
@@ -40,6 +40,9 @@ train:                  # overrides of config/train.yaml (schedule.steps / budge
     occlusion: union    # the union occlusion mask (range map or left-right check) and a weight average it
     l3: 0.1             # lowered D1 on held-out shifted scenes; the occluded-pixel prior (best of 0.1 / 1.0)
                         # holds the pixels L_ph cannot see near the starting network (without it they drift)
+    proxy: 1.0          # confident SGBM matches as sparse targets (section proxy of config/train.yaml): on real
+                        # drives they are what lowers D1 (docs/BENCHMARKS.md "Adaptation on real images": KITTI
+                        # 2012 7.06 -> 5.68 % in 15 min, co-teaching on L_ph alone 7.3 -> 6.7 in 17 min)
   optim:
     lr: 1.0e-4          # the paper's rate
     lr_final_ratio: 0.01  # decay to 1 %: best of 1.0 / 0.1 / 0.01 on the shifted drive (docs/BENCHMARKS.md)
