@@ -116,3 +116,28 @@ def test_error_lines_are_capped_and_printable():
     line = one_line(exc)
     assert len(line) <= MAX_ERROR_CHARS and line.isprintable() and line.startswith("metadata.yaml: bad YAML")
     assert one_line(ValueError("short\nsecond line")) == "short"
+
+
+def test_constructor_defaults_agree_with_the_shipped_yaml():
+    """One source for each default: the dataclasses' defaults are config/train.yaml's (the proxy and
+    camera settings have no constructor defaults at all)."""
+    import dataclasses
+
+    from cot_stereo_ros.config import config_path, load_yaml
+    from cot_stereo_ros.proxy import ProxyConfig
+    from cot_stereo_ros.training.augment import AugmentConfig
+    from cot_stereo_ros.training.camera import CameraConfig
+    from cot_stereo_ros.training.coteach import CoTeachConfig
+
+    shipped = load_yaml(config_path("train.yaml"))
+    for cls, section in ((CoTeachConfig, "coteach"), (AugmentConfig, "augment")):
+        yaml_cfg = shipped[section]
+        for f in dataclasses.fields(cls):
+            default = f.default
+            value = yaml_cfg[f.name]
+            value = tuple(value) if isinstance(value, list) and isinstance(default, tuple) else value
+            assert default == value, f"{section}.{f.name}: constructor {default!r} but config/train.yaml {value!r}"
+        assert set(yaml_cfg) == {f.name for f in dataclasses.fields(cls)}, section
+    for cls, section in ((ProxyConfig, "proxy"), (CameraConfig, "camera")):
+        assert all(f.default is dataclasses.MISSING for f in dataclasses.fields(cls))
+        assert set(shipped[section]) == {f.name for f in dataclasses.fields(cls)}, section
