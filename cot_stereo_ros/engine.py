@@ -30,14 +30,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .choices import BACKENDS, OCCLUSION, PRECISIONS
 from .metrics import kitti_fill
 from .models import StereoModel, default_checkpoint_path, load_checkpoint
-from .occlusion import METHODS as OCCLUSION_METHODS, estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
+from .occlusion import estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
 
-BACKENDS = ("torch", "onnxruntime")
-OCCLUSION = (*OCCLUSION_METHODS, "none")
 ONNX_OPSET = 17
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/BENCHMARKS.md)
 
 

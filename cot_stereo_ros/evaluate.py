@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from cot_stereo_ros.baselines import BASELINES
+from cot_stereo_ros.choices import PRECISIONS
 from cot_stereo_ros.cli_common import run_cli
 from cot_stereo_ros.data.readers import StereoPair, open_folder
 from cot_stereo_ros.fileio import atomic_write
@@ -68,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=None,
                    help="run the network on images resized by this factor in (0, 1] (disparity scored at full size; "
                         "default 1, or the profile's)")
-    p.add_argument("--precision", default=None, choices=("auto", "fp32", "bf16", "fp16"),
+    p.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="the network's arithmetic (StereoEngine precision; bf16 needs AVX512-BF16/AMX or CUDA; "
                         "default auto, or the profile's)")
     p.add_argument("--fill-inconsistent", action="store_true", default=None,

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from cot_stereo_ros.choices import PRECISIONS
 from cot_stereo_ros.cli_common import run_cli
 
 
@@ -37,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output bag (a .bag file for ROS 1 input, a folder for ROS 2); must not exist")
     p.add_argument("--checkpoint", default=None, help="network weights (default: the shipped weights)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
-    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="the network's arithmetic (bf16 needs AVX512-BF16/AMX or CUDA; see README)")
     p.add_argument("--format", choices=("mcap", "sqlite3"), default="mcap", help="output storage for ROS 2 input")
     p.add_argument("--ns", default=None, help="namespace of the added topics (default: that of the left camera, e.g. /stereo)")

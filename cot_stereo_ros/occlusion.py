@@ -17,9 +17,8 @@ from __future__ import annotations
 
 import torch
 
+from .choices import OCCLUSION_METHODS as METHODS  # re-exported: occlusion.METHODS
 from .warp import warp_right_to_left
-
-METHODS = ("range", "lrcheck", "union")
 
 
 def _check(name: str, d: torch.Tensor) -> None:

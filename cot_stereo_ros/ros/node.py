@@ -43,6 +43,7 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
+from cot_stereo_ros.choices import BACKENDS, OCCLUSION, PRECISIONS
 from cot_stereo_ros.codec import CodecError, decode_any
 from cot_stereo_ros.config import ConfigError, config_path, load_yaml
 from cot_stereo_ros.geometry import GeometryError, StereoRig
@@ -75,7 +76,7 @@ PARAMS: dict[str, _Spec] = {
                      "scale, precision, fill_inconsistent and occlusion.method given explicitly override it", True,
                      PROFILES),
     "checkpoint": _Spec("model checkpoint (.pt); empty = the shipped weights", True),
-    "backend": _Spec("inference backend", True, ("torch", "onnxruntime")),
+    "backend": _Spec("inference backend", True, BACKENDS),
     "onnx_path": _Spec("backend onnxruntime: an exported .onnx of the checkpoint (export_onnx); empty = "
                        "export on first use for each image size", True),
     "device": _Spec("inference device: cpu, cuda, cuda:N or auto (torch backend)", True),
@@ -85,7 +86,7 @@ PARAMS: dict[str, _Spec] = {
                    range=(0.1, 1.0)),
     "precision": _Spec("torch backend: auto (fp16 autocast on CUDA, float32 on the CPU), fp32, bf16 (convolutions "
                        "in bfloat16; needs a CPU with AVX512-BF16/AMX or CUDA) or fp16 (CUDA)", True,
-                       ("auto", "fp32", "bf16", "fp16")),
+                       PRECISIONS),
     "fill_inconsistent": _Spec("replace the disparity of pixels that fail the left-right consistency check "
                                "(occluded bands, mismatches) by their background row neighbour; runs the "
                                "right-view pass on every frame", True),
@@ -103,7 +104,7 @@ PARAMS: dict[str, _Spec] = {
     "outputs.depth": _Spec("publish depth (REP-118 32FC1 metres, NaN invalid)"),
     "outputs.points2": _Spec("publish points2 (organised sensor_msgs/PointCloud2)"),
     "outputs.disparity_image": _Spec("publish disparity_image (rgb8 colourised disparity)"),
-    "occlusion.method": _Spec("how occlusion is estimated", True, ("range", "lrcheck", "union", "none")),
+    "occlusion.method": _Spec("how occlusion is estimated", True, OCCLUSION),
     "occlusion.format": _Spec("occlusion topic format: 32FC1 probability or mono8 mask", False,
                               ("probability", "mask")),
     "occlusion.threshold": _Spec("occlusion probability at or above which a pixel counts as occluded",

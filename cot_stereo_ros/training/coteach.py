@@ -69,7 +69,7 @@ class CoTeachConfig:
         out = cls(**cfg)
         if out.mode not in MODES:
             raise CoTeachError(f"mode must be one of {MODES}, got {out.mode!r}")
-        from cot_stereo_ros.occlusion import METHODS as OCCLUSION_METHODS
+        from cot_stereo_ros.choices import OCCLUSION_METHODS
 
         if out.occlusion not in OCCLUSION_METHODS:
             raise CoTeachError(f"occlusion must be one of {OCCLUSION_METHODS}, got {out.occlusion!r}")

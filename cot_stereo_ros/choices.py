@@ -1,0 +1,11 @@
+"""The accepted values of the engine's options, in one torch-free place.
+
+The node's parameter declarations, the CLIs' argument choices and the engine's checks all read
+these tuples, so a new value is added once (the inference profiles are in ``profiles.PROFILES``).
+"""
+from __future__ import annotations
+
+BACKENDS = ("torch", "onnxruntime")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+OCCLUSION_METHODS = ("range", "lrcheck", "union")  # how occlusion is estimated (cot_stereo_ros.occlusion)
+OCCLUSION = (*OCCLUSION_METHODS, "none")  # the engine's and the node's option: a method, or no occlusion
