@@ -582,6 +582,10 @@ def _save_network_a(path: Path, model: torch.nn.Module, cfg: Mapping[str, Any], 
     recipe = {"mode": cfg["coteach"]["mode"], "coteach": dict(cfg["coteach"]), "schedule": dict(cfg["schedule"]),
               "optim": dict(cfg["optim"]), "batch_size": cfg["data"]["batch_size"], "crop": cfg["data"]["crop"],
               "seed": cfg.get("seed", 0)}
+    for section in ("camera", "proxy"):  # the data-side settings, where a run used them
+        if (section == "camera" and (cfg.get("camera") or {}).get("enabled")) or \
+                (section == "proxy" and (cfg["coteach"].get("proxy") or cfg.get("dataset", {}).get("proxy_sources"))):
+            recipe[section] = dict(cfg.get(section) or {})
     # "torch" given as a plain str: torch.__version__ is a TorchVersion, which weights_only loading refuses
     prov = {"data": data, "steps": step, "recipe": recipe, "torch": str(torch.__version__)}
     save_checkpoint(path, model, provenance=prov, extra=extra)
