@@ -73,7 +73,8 @@ def adapt(inputs: list[Path], out: Path, args: argparse.Namespace) -> dict:
     with open(log, "w") as f:
         rc = subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env=dict(os.environ)).returncode
     if rc != 0:
-        raise SystemExit(f"train_from_bag failed ({rc}); see {log}")
+        print(f"train_from_bag failed ({rc}); see {log}", file=sys.stderr)
+        return None
     return json.loads((out / "report.json").read_text())
 
 
@@ -112,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                 score = {f"{g} (other scenes)": subset(real / g, test, scratch / case / "test")}
             else:
                 raise SystemExit(f"unknown case {case!r}")
+            if report is None:  # recorded as failed, the other cases still run
+                continue
             ckpts = {"start": None if args.init == "shipped" else args.init,
                      "adapted": str(out / "train" / "network_a.pt")}
             res = bench_real.run_folders(score, ["node", "network", "sgbm"], ckpts,

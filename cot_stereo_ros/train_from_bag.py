@@ -387,6 +387,20 @@ def pair_folders(inputs: Sequence[str]) -> list[Path] | None:
     return paths
 
 
+def fit_crop(tcfg: dict[str, Any], cache, indices: Sequence[int], say) -> None:
+    """A folder's pairs may differ in size: shrink the training crop to the smallest of them (a
+    multiple of 16), so every batch has one size."""
+    crop = tcfg["data"]["crop"]
+    if not crop or not indices:
+        return
+    sizes = [cache.load(i)[0].shape[:2] for i in indices]
+    h, w = min(s[0] for s in sizes), min(s[1] for s in sizes)
+    fit = [max(16, min(int(crop[0]), h) // 16 * 16), max(16, min(int(crop[1]), w) // 16 * 16)]
+    if fit != [int(crop[0]), int(crop[1])]:
+        say(f"crop: {fit[0]}x{fit[1]} instead of {crop[0]}x{crop[1]}: the smallest pair of the folder is {w}x{h}")
+        tcfg["data"]["crop"] = fit
+
+
 def proxy_dataset(train_set, tcfg: dict[str, Any], init: Path | None, say, progress: bool):
     """``train_set`` with its SGBM proxy labels computed now (``coteach.proxy``); the agreement test,
     when on, compares with the starting network."""
@@ -474,7 +488,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if len(train_idx) < batch:
         raise AdaptError(f"only {len(train_idx)} training pairs after selection (batch size {batch}): record a longer "
                          "drive, or lower --rate / --min-change / --batch-size")
-    say(f"pairs: {n} ({len(train_idx)} for training, {len(val_idx)} held out: the end of the drive); "
+    say(f"pairs: {n} ({len(train_idx)} for training, {len(val_idx)} held out: "
+        f"{'the last pairs of the folder' if folders else 'the end of the drive'}); "
         f"size {cache.info.get('image_size')}; extraction {'reused' if reused else _fmt_time(t_extract)}")
 
     out.mkdir(parents=True, exist_ok=True)
@@ -496,6 +511,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from cot_stereo_ros.training.trainer import train
 
+    if folders:
+        fit_crop(tcfg, cache, train_idx, say)
     train_set = BagPairDataset(cache, train_idx)
     if float(tcfg["coteach"].get("proxy") or 0) > 0:  # label once, before the step timing and the run
         train_set = proxy_dataset(train_set, tcfg, init, say, progress)

@@ -216,3 +216,20 @@ def test_garbage_bag_folder_gives_one_short_printable_line(tmp_path, capsys):
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error:"), lines
         assert len(lines[0]) <= MAX_ERROR_CHARS + len("error: ") and lines[0].isprintable()
+
+
+def test_a_folder_of_pairs_of_different_sizes_trains_with_a_fitting_crop(tmp_path, capsys):
+    from cot_stereo_ros.data.synthetic import render_pair
+
+    root = tmp_path / "mixed"
+    for i, scale in enumerate((0.12, 0.12, 0.1, 0.12)):
+        s = render_pair(200 + i, {"render_scale": scale})
+        write_image(root / "left" / f"{i:03d}.png", s.left)
+        write_image(root / "right" / f"{i:03d}.png", s.right)
+    argv = [str(root), "--out", str(tmp_path / "o"), "--init", "scratch", *FAST, "--val-fraction", "0.25"]
+    assert train_from_bag.cli(argv) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert "crop: 32x64 instead" not in out  # 32x64 fits every pair
+    argv[argv.index("--crop") + 1: argv.index("--crop") + 3] = ["48", "160"]
+    assert train_from_bag.cli(argv + ["--restart"]) == 0, capsys.readouterr().err
+    assert "crop: 32x112 instead of 48x160: the smallest pair of the folder is 124x38" in capsys.readouterr().out
