@@ -303,7 +303,7 @@ def before_after_png(cache, indices: Sequence[int], before: Evaluation, after: E
         da, oa = after.maps[r]
         vmax = float(np.nanpercentile(np.concatenate([db.ravel(), da.ravel()]), 99)) or 1.0
         panels = [(left, None, "left"), (db, "magma", "disparity before"), (da, "magma", "disparity after"),
-                  (ob, "gray", "occlusion before"), (oa, "gray", "occlusion after")]
+                  (ob, "gray", "left-right failures before"), (oa, "gray", "left-right failures after")]
         for c, (img, cmap, title) in enumerate(panels):
             ax = axes[r, c]
             if cmap is None:
