@@ -96,3 +96,15 @@ def load_config(name: str, user_file: str | Path | None = None, overrides: Itera
     if user_file is not None:
         cfg = merge(cfg, load_yaml(user_file))
     return merge(cfg, parse_overrides(overrides))
+
+
+def check_ranges(obj: Any, section: str, error: type[ValueError], probabilities: Iterable[str] = (),
+                 non_negative: Iterable[str] = ()) -> None:
+    """Raise ``error`` naming ``section.key`` when a probability is outside [0, 1] or a
+    non-negative setting is below 0 (the settings dataclasses of augment and camera)."""
+    for key in probabilities:
+        if not 0.0 <= getattr(obj, key) <= 1.0:
+            raise error(f"{section}.{key} is a probability, got {getattr(obj, key)}")
+    for key in non_negative:
+        if getattr(obj, key) < 0:
+            raise error(f"{section}.{key} must be >= 0, got {getattr(obj, key)}")

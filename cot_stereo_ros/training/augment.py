@@ -78,12 +78,10 @@ class AugmentConfig:
         out = cls(**cfg)
         if out.scale[0] <= 0.0:
             raise AugmentError(f"augment.scale must be positive, got {out.scale}")
-        for key in ("flip", "patch_prob", "blur_prob"):
-            if not 0.0 <= getattr(out, key) <= 1.0:
-                raise AugmentError(f"augment.{key} is a probability, got {getattr(out, key)}")
-        for key in ("aspect", "shift", "brightness", "contrast", "saturation", "noise", "gain"):
-            if getattr(out, key) < 0:
-                raise AugmentError(f"augment.{key} must be >= 0, got {getattr(out, key)}")
+        from cot_stereo_ros.config import check_ranges
+
+        check_ranges(out, "augment", AugmentError, ("flip", "patch_prob", "blur_prob"),
+                     ("aspect", "shift", "brightness", "contrast", "saturation", "noise", "gain"))
         return out
 
 

@@ -55,7 +55,7 @@ class CameraConfig:
 
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "CameraConfig":
-        from cot_stereo_ros.config import config_path, load_yaml
+        from cot_stereo_ros.config import check_ranges, config_path, load_yaml
 
         merged = {**dict(load_yaml(config_path("train.yaml"))["camera"]), **dict(cfg or {})}
         known = {f.name for f in fields(cls)}
@@ -67,12 +67,8 @@ class CameraConfig:
             raise CameraError(f"camera.jpeg_quality must be [low, high] within 1..100, got {q!r}")
         merged["jpeg_quality"] = (int(q[0]), int(q[1]))
         out = cls(**merged)
-        for key in ("grey_prob", "misalign_prob", "blur_prob", "jpeg_prob"):
-            if not 0.0 <= getattr(out, key) <= 1.0:
-                raise CameraError(f"camera.{key} is a probability, got {getattr(out, key)}")
-        for key in ("misalign_px", "gain", "gamma", "vignetting", "blur_sigma", "shot", "read"):
-            if getattr(out, key) < 0:
-                raise CameraError(f"camera.{key} must be >= 0, got {getattr(out, key)}")
+        check_ranges(out, "camera", CameraError, ("grey_prob", "misalign_prob", "blur_prob", "jpeg_prob"),
+                     ("misalign_px", "gain", "gamma", "vignetting", "blur_sigma", "shot", "read"))
         return out
 
 
