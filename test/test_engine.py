@@ -256,3 +256,15 @@ def test_read_only_images_infer_without_a_warning(fast_model):
         warnings.simplefilter("error")
         out = engine.infer(left, right)
     assert out.disparity.shape == (32, 64)
+
+
+def test_calibrate_scale_picks_a_realtime_scale_and_keeps_it(fast_model):
+    from cot_stereo_ros.profiles import REALTIME_SCALES
+
+    left = np.random.default_rng(1).integers(0, 255, (48, 96, 3), np.uint8)
+    right = np.roll(left, -3, axis=1)
+    engine = StereoEngine(fast_model, occlusion="none")
+    scale, timing = engine.calibrate_scale(left, right, runs=1)
+    assert scale in REALTIME_SCALES and engine.scale == scale
+    assert timing["sgbm_s"] > 0 and scale in timing["network_s"]
+    assert engine.infer(left, right).disparity.shape == (48, 96)

@@ -159,8 +159,9 @@ def wait_for(pred: Callable[[], bool], timeout: float = 10.0, what: str = "condi
 def harness(ros_context):
     made: list[Harness] = []
 
-    def make(engine=None, **kw) -> Harness:
-        h = Harness(ros_context, engine or FakeEngine(), **kw)
+    def make(engine=None, own_engine: bool = False, **kw) -> Harness:
+        """``own_engine``: the node builds its engine from its parameters (checkpoint, profile, ...)."""
+        h = Harness(ros_context, None if own_engine else (engine or FakeEngine()), **kw)
         made.append(h)
         return h
     yield make
@@ -667,3 +668,17 @@ def test_executable_rejects_a_bad_parameter_with_one_line(ros_context):
                          timeout=60)
     assert res.returncode == 2
     assert "backend must be one of torch, onnxruntime" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_realtime_profile_measures_its_scale_on_the_first_frame(harness, trained):
+    path, s = trained
+    h = harness(own_engine=True, params={"checkpoint": str(path), "profile": "realtime"}, listen=("disparity",))
+    from cot_stereo_ros.profiles import REALTIME_SCALES
+
+    assert h.node.engine.fill_inconsistent is False and h.node.engine.occlusion == "none"
+    assert h.node._scale_pending
+    _publish_sample(h, 3 * SEC, s)
+    wait_for(lambda: h.count() == 1, 60, "the first frame after the scale measurement")
+    assert not h.node._scale_pending and h.node.engine.scale in REALTIME_SCALES
+    d = h.received["disparity"][0]
+    assert d.delta_d == pytest.approx(1.0 / 16.0 / h.node.engine.scale)  # the published metadata follows the scale
