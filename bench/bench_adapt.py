@@ -36,6 +36,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_real  # noqa: E402
 
+from cot_stereo_ros.evaluate import json_safe  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 SPLITS = {  # generalisation: adapt on the first list, score the second (scene folders)
     "eth3d": (["electro_1l", "electro_1s", "electro_2l", "electro_2s", "forest_1s", "terrace_1s", "terrains_1l",
@@ -119,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                      "adapted": str(out / "train" / "network_a.pt")}
             res = bench_real.run_folders(score, ["node", "network", "sgbm"], ckpts,
                                          log=lambda s: print(s, file=sys.stderr))
-            (out / "real.json").write_text(json.dumps(bench_real._finite(res), indent=1))
+            (out / "real.json").write_text(json.dumps(json_safe(res), indent=1))
             b, a = report.get("before") or {}, report.get("after") or {}
             for g, r in res["groups"].items():
                 rows.append((case, g, r, report, b, a))

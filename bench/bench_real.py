@@ -35,6 +35,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cot_stereo_ros.evaluate import json_safe
+
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
 CONFIGS = ("node", "network", "realtime", "sgbm")
 REALTIME_SCALE = 0.8  # README's real-time recipe
@@ -59,16 +61,11 @@ def sgbm_range(pair) -> int:
     return 128
 
 
-def _bf16_ok() -> bool:
-    import torch
-
-    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
 def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict[str, Callable]:
     """``{column label: f(pair) -> disparity}`` for every configuration x checkpoint."""
     from cot_stereo_ros.baselines import sgbm_disparity
     from cot_stereo_ros.engine import StereoEngine
+    from cot_stereo_ros.profiles import fastest_precision
 
     runners: dict[str, Callable] = {}
     for cfg in configs:
@@ -82,7 +79,7 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
                 eng = StereoEngine(ckpt, occlusion="none")
             else:
                 eng = StereoEngine(ckpt, occlusion="none", scale=REALTIME_SCALE,
-                                   precision="bf16" if _bf16_ok() else "fp32")
+                                   precision=fastest_precision("cpu")[0])
             label = cfg if len(checkpoints) == 1 else f"{name}:{cfg}"
             runners[label] = (lambda e: lambda p: np.asarray(e.infer(p.left, p.right).disparity, np.float32))(eng)
     return runners
@@ -149,16 +146,6 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    return obj
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("data", type=Path, help="the shared data folder (holds real_dev/)")
@@ -182,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown(res)
     print(table)
     if args.json:
-        args.json.write_text(json.dumps(_finite({"checkpoints": checkpoints, **res}), indent=1))
+        args.json.write_text(json.dumps(json_safe({"checkpoints": checkpoints, **res}), indent=1))
     if args.markdown:
         args.markdown.write_text(table + "\n")
     return 0

@@ -45,24 +45,31 @@ def _finish(raw: np.ndarray, fill: bool) -> np.ndarray:
     return kitti_fill(d) if fill else d
 
 
+def sgbm_matcher(width: int, channels: int, num_disp: int = 128, block_size: int = 5, uniqueness: int = 10,
+                 speckle_size: int = 100, speckle_range: int = 2) -> cv2.StereoSGBM:
+    """The one OpenCV SGBM configuration (3-way, P1/P2 by OpenCV's guidance, left-right check 1 px),
+    for images ``width`` wide with ``channels`` channels; the proxy labels tighten its filters."""
+    return cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=_num_disp(num_disp, width),
+        blockSize=block_size,
+        P1=8 * channels * block_size**2,
+        P2=32 * channels * block_size**2,
+        disp12MaxDiff=1,
+        preFilterCap=63,
+        uniquenessRatio=uniqueness,
+        speckleWindowSize=speckle_size,
+        speckleRange=speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
+
+
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disp: int = 128, block_size: int = 5,
                    fill: bool = False) -> np.ndarray:
     """OpenCV semi-global block matching (3-way) on an RGB (or grey) uint8 pair."""
     left, right = _check(left, right)
     cn = 1 if left.ndim == 2 else left.shape[2]
-    m = cv2.StereoSGBM_create(
-        minDisparity=0,
-        numDisparities=_num_disp(num_disp, left.shape[1]),
-        blockSize=block_size,
-        P1=8 * cn * block_size**2,
-        P2=32 * cn * block_size**2,
-        disp12MaxDiff=1,
-        preFilterCap=63,
-        uniquenessRatio=10,
-        speckleWindowSize=100,
-        speckleRange=2,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-    )
+    m = sgbm_matcher(left.shape[1], cn, num_disp, block_size)
     return _finish(m.compute(left, right), fill)
 
 

@@ -259,12 +259,12 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
 
-def _finite(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
     """JSON-safe copy: numpy scalars to Python, NaN/inf (a metric with no pixels) to null."""
     if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
+        return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
+        return [json_safe(v) for v in obj]
     if isinstance(obj, (float, np.floating)):
         return float(obj) if np.isfinite(obj) else None
     if isinstance(obj, np.integer):
@@ -282,7 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:
-            json.dump(_finite(res), f, indent=1)
+            json.dump(json_safe(res), f, indent=1)
     return 0
 
 

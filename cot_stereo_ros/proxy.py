@@ -21,12 +21,15 @@ docs/BENCHMARKS.md ("Proxy labels"). Defaults: ``config/train.yaml``, section ``
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+
+from cot_stereo_ros.baselines import sgbm_matcher
+from cot_stereo_ros.data.datasets import image_array
 
 
 class ProxyError(ValueError):
@@ -67,15 +70,6 @@ class ProxyConfig:
         return out
 
 
-def _sgbm(cfg: ProxyConfig, width: int, channels: int) -> cv2.StereoSGBM:
-    n = max(16, min(16 * (cfg.num_disp // 16), 16 * ((width - 1) // 16)))
-    b = cfg.block_size
-    return cv2.StereoSGBM_create(
-        minDisparity=0, numDisparities=n, blockSize=b, P1=8 * channels * b * b, P2=32 * channels * b * b,
-        disp12MaxDiff=1, preFilterCap=63, uniquenessRatio=cfg.uniqueness, speckleWindowSize=cfg.speckle_size,
-        speckleRange=cfg.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-
-
 Reference = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -89,7 +83,8 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
         raise ProxyError(f"proxy labels need two HxWx3 uint8 images of one size, got {left.shape} {left.dtype} "
                          f"and {right.shape} {right.dtype}")
     h, w = left.shape[:2]
-    matcher = _sgbm(cfg, w, 3)
+    matcher = sgbm_matcher(w, 3, cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
+                           speckle_size=cfg.speckle_size, speckle_range=cfg.speckle_range)
     raw_l = matcher.compute(left, right)
     d_l = raw_l.astype(np.float32) / 16.0
     ok = raw_l >= 0
@@ -109,10 +104,6 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
         ref = np.asarray(reference(left, right), np.float32)
         ok &= np.abs(ref - d_l) <= cfg.agree_network
     return np.where(ok, d_l, 0.0).astype(np.float32), ok
-
-
-def _uint8(img: torch.Tensor) -> np.ndarray:
-    return (img.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
 
 
 class ProxyLabelDataset(Dataset):
@@ -158,7 +149,7 @@ class ProxyLabelDataset(Dataset):
     def _label(self, i: int, sample: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if i not in self._labels:
             sample = self.base[i] if sample is None else sample
-            d, ok = proxy_labels(_uint8(sample["left"]), _uint8(sample["right"]), self.cfg, self.reference)
+            d, ok = proxy_labels(image_array(sample["left"]), image_array(sample["right"]), self.cfg, self.reference)
             self._labels[i] = (torch.from_numpy(d)[None], torch.from_numpy(ok)[None])
         return self._labels[i]
 
@@ -170,6 +161,23 @@ class ProxyLabelDataset(Dataset):
         else:
             sample["proxy"], sample["proxy_valid"] = label
         return sample
+
+
+def labelled(dataset: Dataset, cfg: ProxyConfig | Mapping[str, Any] | None,
+             start: torch.nn.Module | str | Path | None = None) -> ProxyLabelDataset:
+    """``dataset`` with proxy labels; the ``agree_network`` test, when on, compares with ``start``
+    (the starting network, or its checkpoint path, loaded only then)."""
+    pcfg = cfg if isinstance(cfg, ProxyConfig) else ProxyConfig.from_dict(cfg)
+    reference = None
+    if pcfg.agree_network is not None:
+        if start is None:
+            raise ProxyError("proxy.agree_network needs starting weights to compare with (not --init scratch)")
+        if not isinstance(start, torch.nn.Module):
+            from cot_stereo_ros.models import load_checkpoint
+
+            start = load_checkpoint(start)[0]
+        reference = network_reference(start)
+    return ProxyLabelDataset(dataset, pcfg, reference)
 
 
 def network_reference(model: torch.nn.Module) -> Reference:

@@ -404,17 +404,9 @@ def fit_crop(tcfg: dict[str, Any], cache, indices: Sequence[int], say) -> None:
 def proxy_dataset(train_set, tcfg: dict[str, Any], init: Path | None, say, progress: bool):
     """``train_set`` with its SGBM proxy labels computed now (``coteach.proxy``); the agreement test,
     when on, compares with the starting network."""
-    from cot_stereo_ros.proxy import ProxyLabelDataset, ProxyConfig, network_reference
+    from cot_stereo_ros.proxy import labelled
 
-    pcfg = ProxyConfig.from_dict(tcfg.get("proxy"))
-    reference = None
-    if pcfg.agree_network is not None:
-        if init is None:
-            raise AdaptError("proxy.agree_network needs starting weights (not --init scratch)")
-        from cot_stereo_ros.models import load_checkpoint
-
-        reference = network_reference(load_checkpoint(init)[0])
-    ds = ProxyLabelDataset(train_set, pcfg, reference)
+    ds = labelled(train_set, tcfg.get("proxy"), init)
     info = ds.precompute(progress)
     say(f"proxy labels: {info['pairs']} pairs, {100 * info['labelled_fraction']:.0f} % of pixels labelled by "
         f"confident SGBM matches ({_fmt_time(info['seconds'])})")

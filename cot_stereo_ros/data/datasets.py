@@ -18,6 +18,11 @@ def _image(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
 
 
+def image_array(t: torch.Tensor) -> np.ndarray:
+    """The inverse of a sample's image tensor: 3xHxW float in [0, 1] -> HxWx3 uint8 (rounded)."""
+    return (t.detach().permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+
+
 def _plane(a: np.ndarray, dtype=None) -> torch.Tensor:
     t = torch.from_numpy(np.ascontiguousarray(a))[None]
     return t if dtype is None else t.to(dtype)

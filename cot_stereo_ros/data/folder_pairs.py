@@ -57,6 +57,3 @@ class FolderPairs:
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         k, j = self._items[i]
         return self.readers[k].images(j)
-
-    def names(self) -> list[str]:
-        return [f"{self.readers[k].root.name}/{self.readers[k].names[j]}" for k, j in self._items]

@@ -24,9 +24,10 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 import cv2
-import numpy as np
 import torch
 import torch.nn.functional as F
+
+from cot_stereo_ros.data.datasets import image_array
 
 from .augment import _blur
 
@@ -95,7 +96,7 @@ def _vignette(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
 
 def _jpeg(x: torch.Tensor, quality: int) -> torch.Tensor:
     """One image 3xHxW in [0, 1] through a JPEG encode/decode at ``quality``."""
-    img = (x.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
+    img = image_array(x)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     out = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else img
     return torch.from_numpy(out).permute(2, 0, 1).to(x.dtype) / 255.0

@@ -510,20 +510,20 @@ def _with_proxy_labels(train_set: Dataset, proxy_cfg: Mapping[str, Any] | None, 
     """``train_set`` with SGBM proxy labels (``coteach.proxy``), and the state dict of the network the
     ``agree_network`` test compares with (None when off): network A as the run starts (on resume, the
     saved one, so the labels stay the same)."""
-    from cot_stereo_ros.proxy import ProxyConfig, ProxyLabelDataset, network_reference
+    from cot_stereo_ros.proxy import ProxyConfig, ProxyLabelDataset, labelled
 
     if isinstance(train_set, ProxyLabelDataset) and not train_set.as_truth:  # labelled by the caller already
         return train_set, None
     try:
         pcfg = ProxyConfig.from_dict(proxy_cfg)
+        start = None
+        if pcfg.agree_network is not None:
+            start = copy.deepcopy(model)
+            if state is not None and state.get("start_net") is not None:
+                start.load_state_dict(state["start_net"])
+        return labelled(train_set, pcfg, start), (start.state_dict() if start is not None else None)
     except ValueError as exc:
         raise TrainError(str(exc)) from None
-    if pcfg.agree_network is None:
-        return ProxyLabelDataset(train_set, pcfg), None
-    start = copy.deepcopy(model)
-    if state is not None and state.get("start_net") is not None:
-        start.load_state_dict(state["start_net"])
-    return ProxyLabelDataset(train_set, pcfg, network_reference(start)), start.state_dict()
 
 
 def _weight_averages(models: Sequence[torch.nn.Module], decay: Any, state: Mapping[str, Any] | None) -> list[Any]:
