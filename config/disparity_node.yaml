@@ -37,6 +37,17 @@ disparity_node:
       rgb: true               # add the left image's colour to points2
     # --- input limits (runtime) ---
     max_pixels: 4000000       # skip frames larger than this (width x height; 4 MP covers automotive cameras); 0 = no limit
+    # --- online adaptation (README "Online adaptation"; the learner's own settings: config/online.yaml) ---
+    adapt:
+      enabled: false          # adapt the network to these cameras while running (runtime; needs backend torch)
+      max_share: 0.3          # largest share of wall-clock time the learner may take (runtime)
+      every_n_frames: 5       # offer every n-th published frame to the learner's pair memory (runtime)
+      lr: 1.0e-4              # learning rate (runtime)
+      save_path: ""           # write the weights in use here (checkpoint format) every save_every_s and at
+                              # shutdown; start the next run from them with checkpoint:=<path>; "" = not saved
+      save_every_s: 300.0     # (runtime)
+      config: ""              # a YAML file overriding config/online.yaml (the learner's own settings); "" = shipped
+      reset: false            # set true to return to the starting weights (it flips back to false)
     # --- observability ---
     diagnostics_period: 1.0   # seconds between /diagnostics messages (read-only)
     warn_throttle_seconds: 5.0

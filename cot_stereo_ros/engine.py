@@ -314,6 +314,26 @@ class StereoEngine:
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}")
 
+    # -- weights (online adaptation) ---------------------------------------------------------------
+    def exclusive(self) -> threading.Lock:
+        """The engine's lock, held during each inference. A learner sharing the device holds it for
+        its own steps, so the two never compete for the cores and weights change only between frames."""
+        return self._lock
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        """A copy of the network's weights (torch backend), taken between two inferences."""
+        if self.model is None or self._onnx is not None:
+            raise ValueError("the network's weights are only reachable with backend='torch'")
+        with self._lock:
+            return {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+
+    def load_weights(self, state_dict: dict[str, torch.Tensor]) -> None:
+        """Replace the network's weights between two inferences (same architecture; torch backend)."""
+        if self.model is None or self._onnx is not None:
+            raise ValueError("the network's weights can only be replaced with backend='torch'")
+        with self._lock:
+            self.model.load_state_dict(state_dict, strict=True)
+
     # -- inference -------------------------------------------------------------------------------
     def _run(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         if self._onnx is not None:

@@ -304,3 +304,8 @@ class LatestSlot(Generic[T]):
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def pending(self) -> bool:
+        """Whether an item waits to be taken."""
+        return self._has_item
+

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import io
 import json
 import math
@@ -27,23 +26,16 @@ import numpy as np
 
 from cot_stereo_ros.cli_common import run_cli
 
-CONFIG = "train_from_bag.yaml"
-
-
 class AdaptError(ValueError):
     """A train_from_bag run that cannot go ahead (too few pairs, bad init, bad option)."""
 
 
 # ------------------------------------------------------------------------------------- options
 def shipped_settings() -> dict[str, Any]:
-    """config/train_from_bag.yaml with its ``train`` section expanded to the full
-    config/train.yaml (plus this file's overrides), so every trainer key can be set by
-    ``--set train.<key>=...`` and a typo is still an error."""
-    from cot_stereo_ros.config import config_path, load_yaml, merge
+    """The shipped settings (:func:`cot_stereo_ros.adaptation.recipe.offline_settings`)."""
+    from cot_stereo_ros.adaptation.recipe import offline_settings
 
-    cfg = load_yaml(config_path(CONFIG))
-    cfg["train"] = merge(load_yaml(config_path("train.yaml")), cfg.get("train") or {})
-    return cfg
+    return offline_settings()
 
 
 def _config_defaults() -> dict[str, Any]:
@@ -195,56 +187,14 @@ def resolve_init(spec: str) -> Path | None:
 
 
 # ------------------------------------------------------------------------------------- evaluation
-@dataclasses.dataclass
-class Evaluation:
-    """Photometric error of a network on held-out pairs, and the maps shown in the figure."""
-
-    l1_in_view: float  # mean |L - warp(R, d)| in grey levels over pixels whose match is in the right image
-    l1_visible: float  # the same over pixels that pass the left-right check
-    occluded_fraction: float  # fraction of pixels failing the left-right check (occluded or inconsistent)
-    pairs: int
-    maps: list[tuple[np.ndarray, np.ndarray]]  # (disparity, occlusion) of the figure pairs
-
-    def as_dict(self) -> dict[str, float | None]:
-        """JSON-ready figures (None where a network left no pixel to score: NaN output, all out of view)."""
-        def num(v: float) -> float | None:
-            return float(v) if math.isfinite(v) else None
-
-        return {"photometric_l1_in_view": num(self.l1_in_view), "photometric_l1_non_occluded": num(self.l1_visible),
-                "occluded_fraction": self.occluded_fraction, "lr_failure_fraction": self.occluded_fraction,
-                "pairs": self.pairs}
-
-
-def evaluate(checkpoint: Path, cache, indices: Sequence[int], figure_pairs: int, device: str = "cpu") -> Evaluation:
-    """Run the engine (the one way to infer) on held-out pairs; photometric error of its disparity."""
-    import torch
-
+def evaluate(checkpoint: Path, cache, indices: Sequence[int], figure_pairs: int, device: str = "cpu"):
+    """The held-out photometric check (:mod:`cot_stereo_ros.adaptation.check`) of a checkpoint,
+    through the engine (the one way to infer), keeping the maps of the figure pairs."""
+    from cot_stereo_ros.adaptation.check import score, score_pairs_of
     from cot_stereo_ros.engine import StereoEngine
-    from cot_stereo_ros.warp import warp_right_to_left
 
     engine = StereoEngine(checkpoint=str(checkpoint), device=device if device != "auto" else "cpu", occlusion="lrcheck")
-    sums = np.zeros(3)
-    counts = np.zeros(2)
-    maps = []
-    for n, i in enumerate(indices):
-        left, right = cache.load(i)
-        out = engine.infer(left, right)
-        disp = np.asarray(out.disparity, np.float32)
-        occ = np.asarray(out.occlusion, np.float32) if out.occlusion is not None else np.zeros_like(disp)
-        R = torch.from_numpy(right).permute(2, 0, 1).float()[None]
-        warped = warp_right_to_left(R, torch.from_numpy(disp)[None, None])[0].permute(1, 2, 0).numpy()
-        err = np.abs(warped - left.astype(np.float32)).mean(axis=2)
-        xs = np.arange(disp.shape[1], dtype=np.float32)[None, :]
-        in_view = np.isfinite(disp) & (xs - disp >= 0) & (xs - disp <= disp.shape[1] - 1)
-        visible = in_view & (occ < 0.5)
-        sums += [err[in_view].sum(), err[visible].sum(), (occ >= 0.5).mean()]
-        counts += [in_view.sum(), visible.sum()]
-        if n < figure_pairs:
-            maps.append((disp, occ))
-    k = max(len(indices), 1)
-    # no pixel to score (non-finite output, every match out of view) is the worst result, not a zero error
-    l1 = [float(sums[j] / counts[j]) if counts[j] else math.inf for j in (0, 1)]
-    return Evaluation(l1[0], l1[1], float(sums[2] / k), len(indices), maps)
+    return score(engine, score_pairs_of(cache, indices), keep_maps=figure_pairs)
 
 
 # ------------------------------------------------------------------------------------- report
@@ -286,7 +236,7 @@ def loss_curve_png(history: list[dict[str, float]]) -> bytes:
     return data
 
 
-def before_after_png(cache, indices: Sequence[int], before: Evaluation, after: Evaluation) -> bytes:
+def before_after_png(cache, indices: Sequence[int], before, after) -> bytes:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -433,20 +383,11 @@ def interrupted_run(train_dir: Path, args: argparse.Namespace, say) -> int | Non
     return total
 
 
-def safety_verdict(before: Evaluation | None, after: Evaluation | None, tolerance: float) -> str:
-    """'better', 'worse' (held-out photometric error up by more than ``tolerance``, relative) or
-    'unchecked' (no held-out pairs)."""
-    if before is None or after is None:
-        return "unchecked"
-    if not math.isfinite(after.l1_in_view):
-        return "worse"
-    return "worse" if after.l1_in_view > before.l1_in_view * (1.0 + tolerance) else "better"
-
-
 # ------------------------------------------------------------------------------------- main
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     t_start = time.monotonic()
+    from cot_stereo_ros.adaptation.check import verdict as check_verdict
     from cot_stereo_ros.data.bag_dataset import BagPairDataset, split_indices
     from cot_stereo_ros.data.bags import resolve_bag_paths
     from cot_stereo_ros.data.cache import build_cache
@@ -526,7 +467,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     t_train = time.monotonic() - t1
     after = evaluate(result.checkpoint, cache, eval_idx, int(rep_cfg["figure_pairs"]), device) if eval_idx else None
 
-    verdict = safety_verdict(before, after, tolerance)
+    verdict = check_verdict(before, after, tolerance)
     keep_start = verdict == "worse" and not args.keep_worse
     adapted = out / "adapted.pt"
     with atomic_write(adapted) as f:
@@ -568,8 +509,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     with atomic_write(out / "report.md", "w") as f:
         f.write(report_markdown(report))
     if before and after:
-        say(f"held-out pixels failing the left-right check: {before.occluded_fraction:.3f} before -> "
-            f"{after.occluded_fraction:.3f} after")
+        say(f"held-out pixels failing the left-right check: {before.lr_failures:.3f} before -> "
+            f"{after.lr_failures:.3f} after")
         say(f"held-out photometric error (mean |L - warp(R, d)|, grey levels, {len(eval_idx)} pairs): "
             f"{before.l1_in_view:.2f} before -> {after.l1_in_view:.2f} after")
     why = ", interrupted" if result.interrupted else (", time budget reached" if result.step < result.total_steps else "")

@@ -38,6 +38,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
@@ -113,6 +114,17 @@ PARAMS: dict[str, _Spec] = {
     "point_cloud.rgb": _Spec("add the left image's colour to points2"),
     "max_pixels": _Spec("frames larger than this many pixels (width x height) are skipped with a warning: a "
                         "multi-megapixel pair would take GBs and seconds; 0 = no limit", range=(0, 1_000_000_000)),
+    "adapt.enabled": _Spec("online adaptation: a background learner adapts the network to these cameras on the "
+                           "frames it sees and hands over weights that pass a held-out check (backend torch)"),
+    "adapt.max_share": _Spec("largest share of wall-clock time the learner may take", range=(0.01, 1.0)),
+    "adapt.every_n_frames": _Spec("offer every n-th published frame to the learner", range=(1, 10000)),
+    "adapt.lr": _Spec("learning rate of online adaptation", range=(1e-7, 1e-2)),
+    "adapt.save_path": _Spec("write the weights in use (checkpoint format) here every adapt.save_every_s and at "
+                             "shutdown; empty = not saved", True),
+    "adapt.config": _Spec("a YAML file overriding the learner's settings in config/online.yaml (pair memory, "
+                          "check, recipe); empty = the shipped ones", True),
+    "adapt.save_every_s": _Spec("seconds between saves of the adapted weights", range=(1.0, 86400.0)),
+    "adapt.reset": _Spec("set true to return to the starting weights (flips back to false)"),
     "diagnostics_period": _Spec("seconds between /diagnostics messages", True, range=(0.1, 60.0)),
     "warn_throttle_seconds": _Spec("at most one warning of a kind per this many seconds", range=(0.0, 3600.0)),
 }
@@ -229,6 +241,8 @@ class DisparityNode(Node):
         self._last_warn: dict[str, float] = {}
         self._info_misses = 0  # consecutive pairs without a camera_info of the same stamp
         self._why_reported: dict[str, int] = {}  # unmatched-image reasons already warned about
+        self._learner: Any = None
+        self._processing = False  # the worker is inside a frame (the learner yields to it)
 
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -246,6 +260,11 @@ class DisparityNode(Node):
         self.engine = engine if engine is not None else self._build_engine()
         self._engine_takes_occlusion = _accepts_kwarg(self.engine.infer, "occlusion")
         self._settings = self._read_settings()
+        if p("adapt.enabled"):
+            try:
+                self._set_adaptation(True)
+            except ValueError as exc:
+                raise NodeConfigError(f"adapt.enabled: {exc}") from None
 
         # --- topics ------------------------------------------------------------------------
         qos_override = QoSOverridingOptions.with_default_policies()
@@ -302,14 +321,76 @@ class DisparityNode(Node):
     def _validate_parameters(self, params: list) -> SetParametersResult:
         for prm in params:
             reason = validate_parameter(prm.name, prm.value)
+            if reason is None and prm.name == "adapt.enabled" and prm.value and self._sync is not None:
+                reason = self._adaptation_unavailable()
             if reason is not None:
                 return SetParametersResult(successful=False, reason=reason)
         return SetParametersResult(successful=True)
+
+    # --- online adaptation -----------------------------------------------------------------------
+    def _adaptation_unavailable(self) -> str | None:
+        """Why this node's engine cannot adapt online, or None."""
+        from cot_stereo_ros.engine import StereoEngine
+
+        if not isinstance(self.engine, StereoEngine) or self.engine.backend != "torch":
+            return "adapt.enabled needs the torch backend (backend:=torch): the learner trains the served network"
+        return None
+
+    def _online_settings(self) -> Any:
+        from cot_stereo_ros.adaptation.online import OnlineSettings
+
+        p = self._param
+        return OnlineSettings(max_share=p("adapt.max_share"), lr=p("adapt.lr"), save_path=p("adapt.save_path"),
+                              save_every_s=p("adapt.save_every_s"))
+
+    def _set_adaptation(self, on: bool) -> None:
+        """Start (creating the learner on first use) or stop online adaptation."""
+        if on and self._learner is None:
+            reason = self._adaptation_unavailable()
+            if reason is not None:
+                raise ValueError(reason)
+            from cot_stereo_ros.adaptation.online import OnlineLearner
+
+            def log(level: str, text: str) -> None:
+                (self.get_logger().info if level == "info" else self.get_logger().warning)(text)
+
+            from cot_stereo_ros.config import load_yaml
+
+            path = self._param("adapt.config")
+            self._learner = OnlineLearner(self.engine, self._online_settings(), load_yaml(path) if path else None,
+                                          busy=lambda: self._slot.pending or self._processing, log=log)
+            self._learner.start()
+        if self._learner is not None:
+            self._learner.set_enabled(on)
+
+    @property
+    def learner(self) -> Any:
+        """The online learner (None until adaptation was first enabled)."""
+        return self._learner
+
+    def _reset_adaptation(self) -> None:
+        if self._learner is not None:
+            self._learner.reset()
+
+        def flip_back() -> None:
+            self.destroy_timer(timer)
+            self.set_parameters([Parameter("adapt.reset", value=False)])
+
+        timer = self.create_timer(0.01, flip_back)
 
     def _apply_parameters(self, params: list) -> None:
         if self._sync is None:  # still declaring
             return
         names = {prm.name for prm in params}
+        if "adapt.enabled" in names:
+            try:
+                self._set_adaptation(self._param("adapt.enabled"))
+            except ValueError as exc:  # a bad adapt.config file: the node keeps serving without adaptation
+                self.get_logger().error(f"online adaptation not started: {str(exc).splitlines()[0]}")
+        if names & {"adapt.max_share", "adapt.lr", "adapt.save_every_s"} and self._learner is not None:
+            self._learner.update(self._online_settings())
+        if "adapt.reset" in names and self._param("adapt.reset"):
+            self._reset_adaptation()
         if names & {"approximate_sync", "approximate_sync_tolerance_seconds", "queue_size"}:
             p = self._param
             self._sync.configure("approximate" if p("approximate_sync") else "exact",
@@ -356,7 +437,9 @@ class DisparityNode(Node):
                 f"inputs {self.input_topics['left_image']}, {self.input_topics['right_image']} "
                 f"({'CompressedImage' if self._compressed else 'Image'}), {self.input_topics['left_camera_info']}, "
                 f"{self.input_topics['right_camera_info']}; sync {sync_txt}, queue {sync.queue_size}; "
-                f"outputs {outs}{' (lazy)' if self._settings.lazy else ''}; diagnostics /diagnostics")
+                f"outputs {outs}{' (lazy)' if self._settings.lazy else ''}; diagnostics /diagnostics; online adaptation "
+                + (f"on (at most {self._param('adapt.max_share'):g} of the time)" if self._learner is not None
+                   and self._learner.enabled else "off"))
 
     # --- callbacks (executor thread: never touch the model here) -------------------------------
     def _image_cb(self, side: str) -> Callable[[Any], None]:
@@ -419,6 +502,7 @@ class DisparityNode(Node):
             item = self._slot.get(timeout=0.2)
             if item is None:
                 continue
+            self._processing = True
             try:
                 self._process(item)
             except Exception as exc:  # one bad frame must never stop the node
@@ -431,6 +515,8 @@ class DisparityNode(Node):
                                 f"{type(exc).__name__}: {exc} ({where.filename}:{where.lineno})")
                 except Exception:  # logging itself failed (shutdown): never kill the worker
                     pass
+            finally:
+                self._processing = False
 
     def _wanted(self, settings: Settings) -> set[str]:
         if not settings.lazy:
@@ -499,8 +585,12 @@ class DisparityNode(Node):
         now = time.monotonic()
         with self._stats.lock:
             self._stats.count["published"] += 1
+            published = self._stats.count["published"]
             self._stats.latency.append((now, now - item.t_complete, t_infer))
             self._stats.last_valid_fraction = out.valid_fraction
+        learner = self._learner
+        if learner is not None and learner.enabled and published % self._param("adapt.every_n_frames") == 0:
+            learner.offer(left, right)
 
     def _infos_for(self, matched: MatchedSet) -> list[Any]:
         with self._info_lock:
@@ -630,6 +720,20 @@ class DisparityNode(Node):
             "frames without camera_info (total)": str(cur["no_camera_info"]),
             "model": str(getattr(self.engine, "model_name", type(self.engine).__name__)),
         }
+        learner = self._learner
+        if learner is not None:
+            st = learner.status()
+            values.update({
+                "adaptation": st["state"],
+                "adaptation steps (total)": str(st["steps"]),
+                "adaptation share of compute": f"{st['share']:.2f}",
+                "adaptation last loss": f"{st['last_loss']:.4f}",
+                "adaptation last check": st["last_check"],
+                "weights version in use": str(st["version"]),
+                "adaptation pairs (train / held out)": f"{st['train_pairs']} / {st['held_out_pairs']}",
+            })
+        else:
+            values["adaptation"] = "off"
         level, message = DiagnosticStatus.OK, "ok"
         if delta.get("failed", 0):
             level, message = DiagnosticStatus.ERROR, f"frames failing: {last_error}"
@@ -661,8 +765,20 @@ class DisparityNode(Node):
         if worker is not None and worker.is_alive() and worker is not threading.current_thread():
             worker.join(timeout)
 
+    def stop_learner(self) -> Any:
+        """Stop online adaptation and save its weights (adapt.save_path); returns the path or None."""
+        learner, self._learner = getattr(self, "_learner", None), None
+        if learner is None:
+            return None
+        try:
+            return learner.stop()
+        except Exception as exc:  # shutdown must go on: say what was not saved
+            self.get_logger().error(f"online adaptation: the adapted weights were not saved: {exc}")
+            return None
+
     def destroy_node(self) -> None:
         self.stop_worker()
+        self.stop_learner()
         super().destroy_node()
 
 

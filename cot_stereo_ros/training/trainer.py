@@ -188,11 +188,8 @@ def _build_networks(cfg: Mapping[str, Any], n: int, init: str | Path | None, see
     if init is not None:
         data = read_checkpoint(init)
         nets = [model_from_checkpoint_dict(data, init) for _ in range(n)]
-        g = torch.Generator().manual_seed(seed + 1)
-        with torch.no_grad():
-            for p in nets[1].parameters() if n > 1 else []:
-                if p.numel() > 1 and p.is_floating_point():
-                    p.add_(float(cfg["init"]["noise"]) * p.std() * torch.randn(p.shape, generator=g))
+        if n > 1:
+            perturb_(nets[1], float(cfg["init"]["noise"]), seed + 1)
         return nets
     nets = []
     for i in range(n):
@@ -202,6 +199,17 @@ def _build_networks(cfg: Mapping[str, Any], n: int, init: str | Path | None, see
         except ValueError as exc:
             raise TrainError(f"model: {exc}") from None
     return nets
+
+
+def perturb_(net: torch.nn.Module, noise: float, seed: int) -> torch.nn.Module:
+    """Network B's initialisation from A's weights: Gaussian noise of ``noise`` times each tensor's
+    standard deviation, added in place (tensors of one element and integer buffers stay)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in net.parameters():
+            if p.numel() > 1 and p.is_floating_point():
+                p.add_(noise * p.std() * torch.randn(p.shape, generator=g).to(p.device))
+    return net
 
 
 def _check_config(cfg: Mapping[str, Any]) -> None:
@@ -394,8 +402,8 @@ def train(
         start_net = None  # network A's starting weights, when the proxy labels' agreement test needs them
         if ct.proxy > 0 and ct.mode != "supervised":
             train_set, start_net = _with_proxy_labels(train_set, cfg.get("proxy"), models[0], state)
-        prior_net = _prior_network(models[0], ct.l3 if ct.mode != "supervised" else 0.0, state)  # no L_ph there
-        emas = _weight_averages(models, opt_cfg.get("ema"), state)
+        prior_net = prior_network(models[0], ct.l3 if ct.mode != "supervised" else 0.0, state)  # no L_ph there
+        emas = weight_averages(models, opt_cfg.get("ema"), state)
         saved = [e.module for e in emas] if emas else models  # what is validated and written out
         if world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -526,7 +534,7 @@ def _with_proxy_labels(train_set: Dataset, proxy_cfg: Mapping[str, Any] | None, 
         raise TrainError(str(exc)) from None
 
 
-def _weight_averages(models: Sequence[torch.nn.Module], decay: Any, state: Mapping[str, Any] | None) -> list[Any]:
+def weight_averages(models: Sequence[torch.nn.Module], decay: Any, state: Mapping[str, Any] | None) -> list[Any]:
     """``optim.ema``: an exponential moving average of each network's weights (and buffers),
     ``torch.optim.swa_utils.AveragedModel``; empty when off. Averaging damps the step-to-step noise
     of small-batch adaptation; the average is what gets validated and saved."""
@@ -541,7 +549,7 @@ def _weight_averages(models: Sequence[torch.nn.Module], decay: Any, state: Mappi
     return emas
 
 
-def _prior_network(model: torch.nn.Module, weight: float, state: Mapping[str, Any] | None) -> torch.nn.Module | None:
+def prior_network(model: torch.nn.Module, weight: float, state: Mapping[str, Any] | None) -> torch.nn.Module | None:
     """``coteach.l3``: a frozen copy of network A as it starts (the init checkpoint), whose disparity
     the occluded-pixel prior holds the dropped pixels near; kept in ``state.pt`` for resume. None when off."""
     if weight <= 0:

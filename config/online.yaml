@@ -1,0 +1,29 @@
+# Online adaptation inside disparity_node (cot_stereo_ros.adaptation.online), used when the node's
+# adapt.enabled is true. The node's adapt.* parameters (share of compute, frame rate, lr, saving) are in
+# config/disparity_node.yaml; the learner's own settings are here. Its training step is the
+# train_from_bag recipe (config/train_from_bag.yaml, section train) with the overrides under `train`.
+reservoir:
+  capacity: 24          # training pairs kept in memory ...
+  recent_share: 0.5     # ... half of them the newest, the rest a uniform sample of everything older
+  held_out: 4           # pairs kept aside for the check before each hand-over (never trained on)
+  held_out_every: 5     # every 5th admitted pair goes to the held-out set
+  min_change: 1.0       # a pair this close to the last admitted one (mean grey-level change) is not admitted
+  min_train_pairs: 4    # no step before the reservoir holds this many training pairs
+step:
+  batch_size: 1         # pairs per step
+  crop: [256, 512]      # random window of each pair (smaller images are used whole)
+  threshold_steps: 1000 # the dynamic occlusion threshold R falls over the first tk_fraction of this many steps
+  yield_s: 0.5          # a step waits up to this long for a frame in progress or waiting, then runs anyway
+check:
+  every_steps: 25       # candidate weights are checked (and, if no worse, handed over) every this many steps
+  tolerance: 0.002      # held-out photometric error may rise above the weights in use by at most this fraction (noise) ...
+  lr_failure_tolerance: 0.02   # ... and the fraction of pixels failing the left-right check above the starting weights' by at most this
+  max_failures: 5       # this many refused candidates in a row pause adaptation (adapt.reset or re-enabling resumes)
+seed: 0
+train:                  # overrides of train_from_bag's recipe for the online step
+  coteach:              # one network on confident SGBM matches alone: in equal time it gained as much as
+    mode: single        # co-teaching on the real drive with half the compute per step (docs/BENCHMARKS.md,
+    photometric: false  # "Adaptation on real images": proxy only 7.06 -> 5.92 KITTI D1 in 5 min, co-teaching
+    l3: 0.0             # + proxy 6.27); no right-view pass and no prior network per step
+  optim:
+    ema: 0.9            # hand over the moving average of the learner's weights
