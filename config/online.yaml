@@ -13,13 +13,16 @@ step:
   batch_size: 1         # pairs per step
   crop: [256, 512]      # random window of each pair (smaller images are used whole)
   threshold_steps: 1000 # the dynamic occlusion threshold R falls over the first tk_fraction of this many steps
-  yield_s: 0.5          # a step waits up to this long for a frame in progress or waiting, then runs anyway
+  steps_per_admission: 4  # admit the newest offered frame after this many steps (its SGBM labels cost ~2-3 steps)
+  yield_s: 0.1          # a step waits up to this long for a frame in progress or waiting, then takes its turn
 check:
   every_steps: 25       # candidate weights are checked (and, if no worse, handed over) every this many steps
   tolerance: 0.002      # held-out photometric error may rise above the weights in use by at most this fraction (noise) ...
   lr_failure_tolerance: 0.02   # ... and the fraction of pixels failing the left-right check above the starting weights' by at most this
   max_failures: 5       # this many refused candidates in a row pause adaptation (adapt.reset or re-enabling resumes)
 seed: 0
+gil_switch_interval_s: 0.0005  # the process's thread switch interval while learning (Python's default 5 ms
+                               # lets the callbacks' Python stall each step; docs/BENCHMARKS.md)
 train:                  # overrides of train_from_bag's recipe for the online step
   coteach:              # one network on confident SGBM matches alone: in equal time it gained as much as
     mode: single        # co-teaching on the real drive with half the compute per step (docs/BENCHMARKS.md,

@@ -3,8 +3,10 @@
 ``OnlineLearner(engine, settings)`` runs in a thread of its own beside the node's inference
 worker. The node offers it every ``every_n_frames``-th frame it publishes; the learner
 
-1. **admits** the pair into a :class:`~.reservoir.PairReservoir` (at the engine's inference
+1. **admits** the pair (after every ``step.steps_per_admission`` steps, the newest frame offered) into a :class:`~.reservoir.PairReservoir` (at the engine's inference
    scale; near-duplicates skipped; every few pairs held out), computing its SGBM proxy labels once;
+   (the labelling runs outside the engine's lock: a second of SGBM at 1242x375 would otherwise hold
+   a frame back that long; it counts against the share);
 2. **steps**: one step of the adaptation recipe (``training.coteach.coteach_step``: one network on
    proxy labels by default, co-teaching of two networks if ``config/online.yaml`` says so) on a
    random crop of reservoir pairs, holding the engine's lock, so it never runs during an inference
@@ -27,6 +29,7 @@ from __future__ import annotations
 import collections
 import copy
 import dataclasses
+import sys
 import threading
 import time
 from pathlib import Path
@@ -127,6 +130,7 @@ class OnlineLearner:
         self._min_pairs = max(int(res["min_train_pairs"]), int(step["batch_size"]))
         self._batch, self._crop = int(step["batch_size"]), tuple(int(x) for x in step["crop"])
         self._horizon, self._yield_s = int(step["threshold_steps"]), float(step["yield_s"])
+        self._steps_per_admission = int(step["steps_per_admission"])
         self._check_every, self._max_failures = int(check["every_steps"]), int(check["max_failures"])
         self._tolerance = float(check["tolerance"])
         self._lr_tolerance = check.get("lr_failure_tolerance")
@@ -164,10 +168,17 @@ class OnlineLearner:
         self.last_save = ""
         self.time_s = 0.0  # compute time spent learning (steps, checks, labels)
         self._t_saved = time.monotonic()
-        self._stepped_since_admission = True
+        self._steps_since_admission = 0
 
     # -- control (any thread) -------------------------------------------------------------------
     def start(self) -> None:
+        """Start the learner thread. Lowers the interpreter's thread switch interval to
+        ``gil_switch_interval_s``: a training step is hundreds of short torch calls, each giving
+        the GIL back, and with the default 5 ms the subscription callbacks' Python work stalls it
+        (and the engine lock it holds) for seconds (docs/BENCHMARKS.md, "Online adaptation")."""
+        interval = self.cfg.get("gil_switch_interval_s")
+        if interval and interval < sys.getswitchinterval():
+            sys.setswitchinterval(float(interval))
         if self._thread is None:
             self._thread = threading.Thread(target=self._loop, name="online_adaptation", daemon=True)
             self._thread.start()
@@ -267,17 +278,18 @@ class OnlineLearner:
             self._wait(min(rest, 0.2))
             return
         ready = len(self.reservoir) >= self._min_pairs
-        if self._inbox and (not ready or self._stepped_since_admission):  # admitting never starves the steps
+        if self._inbox and (not ready or self._steps_since_admission >= self._steps_per_admission):
             self._yield_to_frames()
-            self._timed(self._admit_locked, *self._inbox.popleft())
-            self._stepped_since_admission = False
+            self._timed(self._admit, *self._inbox.popleft())  # SGBM labels: OpenCV, outside the engine's lock
+            self._steps_since_admission = 0
             return
         if not ready:
             self._wait(0.2)
             return
         self._yield_to_frames()
-        self._timed(self._step_locked)
-        self._stepped_since_admission = True
+        with self.engine.exclusive():  # waiting for the frame in progress is neither work nor rest
+            self._timed(self._step)
+        self._steps_since_admission += 1
         if self.steps % self._check_every == 0:
             self._check_and_hand_over()
 
@@ -298,10 +310,6 @@ class OnlineLearner:
         deadline = time.monotonic() + self._yield_s
         while self._busy() and time.monotonic() < deadline and not self._stop.is_set():
             time.sleep(0.005)
-
-    def _admit_locked(self, left: np.ndarray, right: np.ndarray) -> None:
-        with self.engine.exclusive():  # SGBM labelling is compute too: never beside an inference
-            self._admit(left, right)
 
     def _admit(self, left: np.ndarray, right: np.ndarray) -> None:
         """Into the reservoir at the engine's inference scale, with proxy labels."""
@@ -362,10 +370,6 @@ class OnlineLearner:
                 if key in e.extras:
                     samples[key].append(torch.from_numpy(np.ascontiguousarray(e.extras[key][win]))[None].to(self.device))
         return {k: torch.stack(v) for k, v in samples.items()}
-
-    def _step_locked(self) -> None:
-        with self.engine.exclusive():
-            self._step()
 
     def _step(self) -> dict[str, float]:
         """One step of the recipe (Algorithm 1, lines 4-8) on reservoir pairs."""
