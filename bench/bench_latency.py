@@ -80,6 +80,8 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
 
         torch.manual_seed(0)
         model = build_model(cfg["backbone"], **cfg.get("options", {}))
+        if cfg.get("precision") == "int8":  # quantised from a checkpoint file: the shipped one (cached per size)
+            model = None
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
                               precision=cfg.get("precision", "auto"),
                               occlusion="range" if cfg.get("occlusion") else "none",
@@ -110,7 +112,8 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
 
 def _configs(args) -> list[tuple[str, dict]]:
     out = []
-    precisions = [{} if p == "auto" else {"precision": p} for p in args.precisions]
+    precisions = [{} if p == "auto" else {"precision": p} for p in args.precisions if p != "int8"]
+    ort_precisions = [{}] + ([{"precision": "int8"}] if "int8" in args.precisions else [])
     for size in args.sizes:
         out += [(size, {"kind": "sgbm"}), (size, {"kind": "bm"})]
         for backbone in args.backbones:
@@ -119,7 +122,7 @@ def _configs(args) -> list[tuple[str, dict]]:
             for scale in args.scales:
                 sc = {} if scale == 1.0 else {"scale": scale}
                 for backend in args.backends:
-                    for pc in (precisions if backend == "torch" else [{}]):
+                    for pc in (precisions if backend == "torch" else ort_precisions):
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": backend, **sc, **pc}))
                 if backbone == "fast":
                     for opts in args.fast_options:  # architecture variants (random weights)
@@ -153,8 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backends", nargs="+", default=["torch", "onnxruntime"])
     p.add_argument("--scales", nargs="+", type=float, default=[1.0],
                    help="network inference scales (StereoEngine scale; disparity still at full size)")
-    p.add_argument("--precisions", nargs="+", default=["auto"], choices=["auto", "fp32", "bf16"],
-                   help="StereoEngine precision of the torch rows (bf16: CPUs with AVX512-BF16/AMX)")
+    p.add_argument("--precisions", nargs="+", default=["auto"], choices=["auto", "fp32", "bf16", "int8"],
+                   help="StereoEngine precision of the torch rows (bf16: CPUs with AVX512-BF16/AMX); int8 adds "
+                        "ONNX Runtime int8 rows (the shipped weights quantised, cached)")
     p.add_argument("--fast-options", nargs="*", default=[], metavar="JSON",
                    help='also time fast-backbone variants built with these options, e.g. \'{"max_disp": 128}\'')
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")

@@ -150,17 +150,27 @@ def run_node(data: Path, cache: str, adapt: bool, minutes: float, segment_s: flo
     return {"rows": rows, "snapshots": snapshots, "saved": str(saved) if saved else None}
 
 
-def score_snapshots(snapshots: list, held: list) -> list[dict]:
-    """Held-out photometric error and left-right failures of each weight copy."""
+def score_snapshots(snapshots: list, held: list, kitti: Path | None) -> list[dict]:
+    """Held-out photometric error and left-right failures of each weight copy, and (with ``kitti``,
+    a folder with ground truth) its D1 there with the node's defaults."""
     from cot_stereo_ros.adaptation.check import score
+    from cot_stereo_ros.data.readers import open_folder
     from cot_stereo_ros.engine import StereoEngine
+    from cot_stereo_ros.metrics import combine, disparity_metrics
 
     engine = StereoEngine(occlusion="lrcheck")
+    node = StereoEngine(fill_inconsistent=True)
+    truth = [p for p in (open_folder(kitti)[i] for i in range(len(open_folder(kitti)))) if p.disp is not None] if kitti else []
     out = []
     for t, weights, _ in snapshots:
         engine.load_weights(weights)
         s = score(engine, held)
-        out.append({"t_s": t, "photometric": s.l1_in_view, "lr_failures": s.lr_failures})
+        row = {"t_s": t, "photometric": s.l1_in_view, "lr_failures": s.lr_failures}
+        if truth:
+            node.load_weights(weights)
+            row["kitti2012_d1"] = combine([disparity_metrics(node.infer(p.left, p.right).disparity, p.disp, valid=p.valid)
+                                           for p in truth])["d1_all"]
+        out.append(row)
     return out
 
 
@@ -187,9 +197,9 @@ def main() -> int:
     on = run_node(args.data, args.cache, True, args.minutes, args.segment, args.rate, args.out / "adapted.pt")
     off = (run_node(args.data, args.cache, False, args.off_minutes, args.segment, args.rate, None)
            if args.off_minutes > 0 else None)
-    scores = score_snapshots(on["snapshots"], held)
-    result = {"on": on["rows"], "off": off["rows"] if off else None, "held_out_scores": scores, "saved": on["saved"]}
     kitti = args.data / "real_dev" / "kitti2012"
+    scores = score_snapshots(on["snapshots"], held, kitti if kitti.is_dir() else None)
+    result = {"on": on["rows"], "off": off["rows"] if off else None, "held_out_scores": scores, "saved": on["saved"]}
     if on["saved"] and kitti.is_dir():
         from bench_real import run_folders
 
@@ -199,13 +209,14 @@ def main() -> int:
     (args.out / "result.json").write_text(json.dumps(result, indent=1, default=float))
 
     print("\n| t (s) | output Hz (on) | inference ms (on) | latency ms median / p90 (on) | learner steps | share | "
-          "weights version | held-out photometric | held-out LR failures |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    print(f"| 0 | | | | 0 | | 0 | {scores[0]['photometric']:.3f} | {scores[0]['lr_failures']:.3f} |")
+          "weights version | held-out photometric | held-out LR failures | KITTI 2012 D1 % |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    kd = lambda s: f"{s['kitti2012_d1']:.2f}" if "kitti2012_d1" in s else "n/a"  # noqa: E731
+    print(f"| 0 | | | | 0 | | 0 | {scores[0]['photometric']:.3f} | {scores[0]['lr_failures']:.3f} | {kd(scores[0])} |")
     for r, s in zip(on["rows"], scores[1:]):
         print(f"| {r['t_s']:.0f} | {r['output_hz']:.2f} | {r['inference_ms_median']:.0f} | {r['latency_ms_median']:.0f} / "
               f"{r['latency_ms_p90']:.0f} | {r['steps']} | {r['share']:.2f} | {r['version']} | {s['photometric']:.3f} | "
-              f"{s['lr_failures']:.3f} |")
+              f"{s['lr_failures']:.3f} | {kd(s)} |")
     if off:
         hz = np.mean([r["output_hz"] for r in off["rows"]])
         inf = np.median([r["inference_ms_median"] for r in off["rows"]])

@@ -11,7 +11,9 @@ Groups (each scored on all pixels with ground truth and on the non-occluded ones
 Configurations (``--configs``): ``node`` (what disparity_node publishes with its shipped defaults:
 the two-view pass with the left-right fill and blend), ``network`` (the left view's estimate
 alone), ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has
-it, else fp32) and ``sgbm`` (``baselines.sgbm_disparity``, KITTI-filled by the metrics). SGBM's
+it, else fp32), ``int8`` (the left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``;
+not in the default set: each image size is quantised once, about half a minute) and ``sgbm``
+(``baselines.sgbm_disparity``, KITTI-filled by the metrics). SGBM's
 range is the scene's ``ndisp`` from ``calib.txt`` rounded up to 16 where it is plausible (below
 half the width: Middlebury), else 128 (KITTI, ETH3D, whose calib.txt says ndisp = width).
 Metrics: ``cot_stereo_ros.metrics`` (D1 = error > 3 px and > 5 %, bad-2, EPE), pooled over the
@@ -38,7 +40,7 @@ import numpy as np
 from cot_stereo_ros.evaluate import json_safe
 
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
-CONFIGS = ("node", "network", "realtime", "sgbm")
+CONFIGS = ("node", "network", "realtime", "sgbm", "int8")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
@@ -77,6 +79,8 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
                 eng = StereoEngine(ckpt, fill_inconsistent=True)
             elif cfg == "network":
                 eng = StereoEngine(ckpt, occlusion="none")
+            elif cfg == "int8":  # the network alone, ONNX Runtime int8 (quantised per image size, cached)
+                eng = StereoEngine(ckpt, backend="onnxruntime", precision="int8", occlusion="none")
             else:
                 eng = StereoEngine(ckpt, occlusion="none", scale=REALTIME_SCALE,
                                    precision=fastest_precision("cpu")[0])
@@ -152,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", action="append", default=[],
                    help="network checkpoint, or NAME=PATH; repeat to compare (default: the shipped weights)")
     p.add_argument("--groups", default=",".join(GROUPS), help=f"comma-separated subset of {','.join(GROUPS)}")
-    p.add_argument("--configs", default=",".join(CONFIGS), help=f"comma-separated subset of {','.join(CONFIGS)}")
+    p.add_argument("--configs", default="node,network,realtime,sgbm",
+                   help=f"comma-separated subset of {','.join(CONFIGS)} (int8 quantises per image size: slow)")
     p.add_argument("--json", type=Path, help="write every figure (pooled and per pair) here")
     p.add_argument("--markdown", type=Path, help="write the table here")
     args = p.parse_args(argv)

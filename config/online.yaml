@@ -29,4 +29,4 @@ train:                  # overrides of train_from_bag's recipe for the online st
     photometric: false  # "Adaptation on real images": proxy only 7.06 -> 5.92 KITTI D1 in 5 min, co-teaching
     l3: 0.0             # + proxy 6.27); no right-view pass and no prior network per step
   optim:
-    ema: 0.9            # hand over the moving average of the learner's weights
+    ema: 0.98           # hand over the moving average of the learner's weights (as train_from_bag)

@@ -91,8 +91,12 @@ def _resolve_precision(precision: str, backend: str, device: torch.device) -> st
         raise ValueError(f"unknown precision {precision!r} (known: {', '.join(PRECISIONS)})")
     if precision == "auto":
         return "fp16" if device.type == "cuda" else "fp32"
+    if precision == "int8":
+        if backend != "onnxruntime":
+            raise ValueError("precision int8 needs backend='onnxruntime' (ONNX Runtime's quantised kernels)")
+        return precision
     if precision != "fp32" and backend != "torch":
-        raise ValueError(f"precision {precision} needs backend='torch' (the ONNX graph is float32)")
+        raise ValueError(f"precision {precision} needs backend='torch' (the ONNX graph is float32; int8 is quantised)")
     if precision == "fp16" and device.type != "cuda":
         raise ValueError("precision fp16 needs a CUDA device; on the CPU use bf16")
     if precision == "bf16" and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
@@ -156,10 +160,12 @@ def export_onnx(checkpoint_or_model: str | os.PathLike | StereoModel, path: str 
 class _OnnxRunner:
     """ONNX Runtime sessions, one per padded input size (exported on demand or given)."""
 
-    def __init__(self, model: StereoModel | None, onnx_path: str | os.PathLike | None, threads: int | None) -> None:
+    def __init__(self, model: StereoModel | None, onnx_path: str | os.PathLike | None, threads: int | None,
+                 int8_from: Path | None = None) -> None:
         import onnxruntime as ort
 
         self._ort, self._model, self._threads = ort, model, threads
+        self._int8_from = int8_from  # int8: graphs are quantised from this checkpoint (cached per size)
         self._sessions: dict[tuple[int, int], Any] = {}
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._fixed: tuple[int, int] | None = None
@@ -195,8 +201,13 @@ class _OnnxRunner:
         if (hp, wp) not in self._sessions:
             if self._tmp is None:
                 self._tmp = tempfile.TemporaryDirectory(prefix="cot_stereo_onnx_")
-            path = Path(self._tmp.name) / f"model_{hp}x{wp}.onnx"
-            export_onnx(self._model, path, hp, wp)
+            if self._int8_from is not None:
+                from .quantize import cached_model
+
+                path = cached_model(self._int8_from, hp, wp)
+            else:
+                path = Path(self._tmp.name) / f"model_{hp}x{wp}.onnx"
+                export_onnx(self._model, path, hp, wp)
             self._sessions[(hp, wp)] = self._open(path)
         return self._sessions[(hp, wp)], (hp, wp)
 
@@ -288,7 +299,14 @@ class StereoEngine:
             self.model = model.to(self.device).eval()
             self._info = {"name": model.name, "max_disp": model.max_disp, "size_divisor": model.size_divisor,
                           "params": model.num_parameters()}
-            self._onnx = _OnnxRunner(self.model, onnx_path, self.threads) if backend == "onnxruntime" else None
+            int8_from = None
+            if self.precision == "int8" and onnx_path is None:
+                int8_from = Path(self.meta["path"]) if "path" in self.meta else None
+                if int8_from is None:
+                    raise ValueError("precision int8 with an in-memory model: quantise it first "
+                                     "(python -m cot_stereo_ros.quantize) and pass onnx_path")
+            self._onnx = (_OnnxRunner(self.model, onnx_path, self.threads, int8_from)
+                          if backend == "onnxruntime" else None)
         self._lock = threading.Lock()  # one inference at a time (torch threads are process-wide)
 
     # -- what the node logs and the messages need --------------------------------------------------

@@ -21,6 +21,7 @@ from typing import Any, Sequence
 
 from cot_stereo_ros.choices import PRECISIONS
 from cot_stereo_ros.cli_common import run_cli
+from cot_stereo_ros.profiles import PROFILES, resolve_profile
 
 
 class InferBagError(ValueError):
@@ -38,8 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output bag (a .bag file for ROS 1 input, a folder for ROS 2); must not exist")
     p.add_argument("--checkpoint", default=None, help="network weights (default: the shipped weights)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
-    p.add_argument("--precision", default="auto", choices=PRECISIONS,
-                   help="the network's arithmetic (bf16 needs AVX512-BF16/AMX or CUDA; see README)")
+    p.add_argument("--profile", choices=PROFILES, default=None,
+                   help="write what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
+                        "--precision and --[no-]fill-inconsistent given explicitly override it (default: accurate)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="run the network on images resized by this factor in (0, 1] (default 1, or the profile's)")
+    p.add_argument("--precision", default=None, choices=PRECISIONS,
+                   help="the network's arithmetic (bf16 needs AVX512-BF16/AMX or CUDA; int8 the onnxruntime "
+                        "backend; see README; default auto, or the profile's)")
     p.add_argument("--format", choices=("mcap", "sqlite3"), default="mcap", help="output storage for ROS 2 input")
     p.add_argument("--ns", default=None, help="namespace of the added topics (default: that of the left camera, e.g. /stereo)")
     p.add_argument("--left", default=None, help="left image topic (default: discovered)")
@@ -55,9 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion-format", choices=("probability", "mask"), default="probability",
                    help="occlusion as 32FC1 probability or mono8 mask")
     p.add_argument("--occlusion-threshold", type=float, default=0.5, help="mask threshold")
-    p.add_argument("--fill-inconsistent", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--fill-inconsistent", action=argparse.BooleanOptionalAction, default=None,
                    help="fill pixels that fail the left-right check with their background neighbour (default on, "
-                        "as in disparity_node)")
+                        "as in disparity_node, or the profile's)")
     p.add_argument("--lr-blend", type=float, default=None,
                    help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
                         "(default: as in disparity_node)")
@@ -117,8 +124,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not checkpoint.is_file():
                 raise InferBagError(f"--checkpoint {checkpoint}: no such file")
         blend = {} if args.lr_blend is None else {"lr_blend": args.lr_blend}
-        engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=args.fill_inconsistent,
-                              precision=args.precision, **blend)
+        res = resolve_profile(args.profile or "accurate", {"scale": args.scale, "precision": args.precision,
+                                                           "fill_inconsistent": args.fill_inconsistent}, device=args.device)
+        print(res.summary())
+        st = res.settings
+        if st["occlusion"] == "none":
+            want.remove("occlusion")
+        try:
+            engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=st["fill_inconsistent"],
+                                  precision=st["precision"], scale=1.0 if st["scale"] == "auto" else st["scale"],
+                                  occlusion=st["occlusion"], **blend)
+        except ValueError as exc:
+            raise InferBagError(str(exc)) from None
+        pending = [st["scale"] == "auto"]  # realtime: measured on the first pair, as the node does
         max_disp = float(getattr(engine, "max_disp", None) or getattr(getattr(engine, "model", None), "max_disp", 192.0))
         options = OutputOptions(disparity_range=max_disp, occlusion_format=args.occlusion_format,
                                 occlusion_threshold=args.occlusion_threshold)
@@ -130,6 +148,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 w.write_raw(conn.topic, t_ns, conn.msgtype, raw)
 
             for pair in src.pairs(tap=copy):
+                if pending[0]:
+                    pending[0] = False
+                    scale, _ = engine.calibrate_scale(pair.left, pair.right)
+                    print(f"profile realtime: scale {scale:g} (one view no slower than SGBM on this CPU)")
                 result = engine.infer(pair.left, pair.right)
                 rig = src.report.rig
                 if rig is not None and (rig.width, rig.height) != (pair.left.shape[1], pair.left.shape[0]):

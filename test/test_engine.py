@@ -214,7 +214,7 @@ def test_no_checkpoint_means_shipped_default_or_clear_error():
 
 def test_bad_precision_arguments():
     with pytest.raises(ValueError, match="unknown precision"):
-        StereoEngine(_Const(), precision="int8")
+        StereoEngine(_Const(), precision="int4")
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
             StereoEngine(_Const(), precision="fp16")

@@ -229,10 +229,11 @@ def test_node_adapts_online_and_saves_what_it_serves(ros_context, hazy_scenes, t
 
     cfg = tmp_path / "online.yaml"
     cfg.write_text("reservoir: {held_out_every: 4, min_train_pairs: 6}\ncheck: {every_steps: 10, max_failures: 30}\n"
-                   "step: {crop: [128, 256]}\n")
+                   "step: {crop: [128, 256]}\ntrain: {optim: {ema: 0.9}}\n")  # a bounded run: a faster rate than shipped
     engine = StereoEngine(occlusion="none")
     save = tmp_path / "adapted.pt"
     h = _node_harness(ros_context, engine, {"adapt.enabled": True, "adapt.max_share": 0.9, "adapt.every_n_frames": 1,
+                                            "adapt.lr": 1e-4,
                                             "adapt.save_path": str(save), "adapt.config": str(cfg)})
     try:
         before, _ = _pass_d1(h, hazy_scenes, 1 * SEC)

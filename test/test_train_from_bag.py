@@ -122,6 +122,25 @@ def test_infer_bag_adds_disparity_and_occlusion(trained, tiny_bag, tmp_path, cap
     assert "wrote" in text
 
 
+def test_infer_bag_profile_realtime_writes_one_view(trained, tiny_bag, tmp_path, capsys):
+    from rosbags.highlevel import AnyReader
+
+    out = tmp_path / "realtime.bag"
+    rc, text, err = run_cli(capsys, infer_bag.cli, [str(tiny_bag), "--out", str(out), "--checkpoint",
+                                                    str(trained / "adapted.pt"), "--no-progress", "--profile", "realtime",
+                                                    "--scale", "0.5", "--max-pairs", "2"])
+    assert rc == 0, err
+    assert "profile realtime: scale 0.5" in text and "fill_inconsistent false, occlusion none" in text
+    with AnyReader([out]) as r:
+        topics = {c.topic for c in r.connections}
+    assert "/stereo/disparity" in topics and "/stereo/occlusion" not in topics
+    with pytest.raises(SystemExit) as info:
+        infer_bag.cli([str(tiny_bag), "--out", str(tmp_path / "x.bag"), "--profile", "fast"])
+    assert info.value.code == 2 and "'accurate', 'balanced', 'realtime'" in capsys.readouterr().err
+    rc, _, err = run_cli(capsys, infer_bag.cli, [str(tiny_bag), "--out", str(tmp_path / "y.bag"), "--precision", "int8"])
+    assert_one_line_error(rc, err, "precision int8 needs backend='onnxruntime'")
+
+
 def test_help_documents_every_option(capsys):
     for mod in (train_from_bag, infer_bag, make_drive):
         parser = mod.build_parser()

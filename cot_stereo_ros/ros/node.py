@@ -16,7 +16,10 @@ fixes what users trip over with it and with DNN wrappers:
   ``disparity_image`` (see :mod:`cot_stereo_ros.outputs` for the conventions); with ``lazy`` only
   outputs with subscribers are computed (no occlusion pass when nobody listens to it);
 - diagnostics on ``/diagnostics`` (rates, latency, drops), throttled warnings; a bad frame (size
-  mismatch, unsupported encoding, garbage, an exception in the model) is logged and skipped.
+  mismatch, unsupported encoding, garbage, an exception in the model) is logged and skipped;
+- online adaptation (``adapt.*``, off by default): :class:`cot_stereo_ros.adaptation.online.OnlineLearner`
+  trains a copy of the served network on the frames it publishes, within ``adapt.max_share`` of the
+  time, and hands checked weights to the engine between two frames.
 
 The engine may be injected (``DisparityNode(engine=...)``, tests and benchmarks): any object with
 ``infer(left, right) -> obj`` with ``.disparity`` (HxW float32) and ``.occlusion`` (HxW or None),
