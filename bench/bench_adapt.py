@@ -131,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     print("|" + "---|" * 13)
     for case, g, r, rep, b, a in rows:
         s0, s1, sg = r["start:node"], r["adapted:node"], r["sgbm"]
-        drive = (f"{b.get('photometric_l1_in_view', float('nan')):.2f} -> {a.get('photometric_l1_in_view') or float('nan'):.2f} / "
+        drive = (f"{b.get('photometric_l1_in_view', float('nan')):.2f} -> "
+                 f"{a.get('photometric_l1_in_view') or float('nan'):.2f} / "
                  f"{b.get('lr_failure_fraction', float('nan')):.3f} -> {a.get('lr_failure_fraction', float('nan')):.3f}"
                  if b and a else "-")
         print(f"| {case} | {g} | {s0['d1_all']:.2f} | {s1['d1_all']:.2f} | {100 * (s1['d1_all'] / s0['d1_all'] - 1):+.0f} % | "

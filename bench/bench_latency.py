@@ -1,4 +1,4 @@
-"""Inference latency per backbone x backend at 1242x375 and half size, against OpenCV SGBM and BM.
+r"""Inference latency per backbone x backend at 1242x375 and half size, against OpenCV SGBM and BM.
 
 Each configuration runs in a fresh subprocess (so its peak RSS, ``ru_maxrss``, is its own) and
 times ``StereoEngine.infer`` (uint8 RGB numpy in, float32 disparity out, all conversions
@@ -220,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
           f"OMP_WAIT_POLICY={policy}; median of {args.runs} runs after one warm-up, in blocks of {args.block} "
           f"alternating with SGBM; {args.repeat} round(s) over all configurations (medians over rounds, ratio range "
           f"= lowest and highest round); random weights.\n")
-    print("| size | method | median ms | CPU ms | SGBM ms (same process) | ratio to SGBM | ratio range | peak RSS MB | load avg |")
+    print("| size | method | median ms | CPU ms | SGBM ms (same process) | ratio to SGBM | ratio range | peak RSS MB "
+          "| load avg |")
     print("|---|---|---|---|---|---|---|---|---|")
     med = statistics.median
     for i, (size, cfg) in enumerate(configs):

@@ -239,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr, flush=True)
     print(f"\n{args.width}x{args.height} rgb8 pairs, {platform.machine()}, {os.cpu_count()} CPUs, scale {args.scale:g}, "
           f"up to {args.frames} latency samples, sustained window >= {args.seconds:g} s at {args.input_hz:g} Hz "
-          f"input; precision {args.precision}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; load average {load0:.1f} at start, "
+          f"input; precision {args.precision}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
+          f"load average {load0:.1f} at start, "
           f"{os.getloadavg()[0]:.1f} at end\n")
     print("| engine | backend | latency median (ms) | latency max (ms) | of which inference (ms) | samples | "
           "sustained rate (Hz) |")

@@ -64,7 +64,7 @@ def pool_rate(n: int, seed: int, cfg: dict, domain: str | None, processes: int) 
 
 
 def stages(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
-    """One-thread time split of render_pair's stages (ms per pair, process CPU time)."""
+    """One-thread time split of the renderer, stage by stage: ms per pair, process CPU time."""
     import math
 
     import cot_stereo_ros.data.render as R_
@@ -137,8 +137,9 @@ def main() -> None:
     if a.processes:
         cfg = {"render_scale": a.scale, "threads": 1}
         out[f"processes={a.processes}"] = {k: round(v, 2) for k, v in
-                                          pool_rate(a.pairs, a.seed, cfg, a.domain, a.processes).items()}
-    out["stages_ms_one_thread"] = {k: round(v, 1) for k, v in stages(max(3, a.pairs // 4), a.seed, {"render_scale": a.scale}, a.domain).items()}
+                                           pool_rate(a.pairs, a.seed, cfg, a.domain, a.processes).items()}
+    out["stages_ms_one_thread"] = {k: round(v, 1) for k, v in stages(
+        max(3, a.pairs // 4), a.seed, {"render_scale": a.scale}, a.domain).items()}
     if a.baselines:
         out["baselines"] = baselines(a.baselines, a.seed, {"render_scale": a.scale}, a.domain)
     out["load_after"] = _load()

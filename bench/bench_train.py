@@ -63,7 +63,8 @@ def worker(args) -> None:
 
 def run(backbone: str, procs: int, args, data: Path, tmp: Path) -> dict:
     out = tmp / f"{backbone}-{procs}"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}"] if procs > 1 else [sys.executable]
+    cmd = ([sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}"]
+           if procs > 1 else [sys.executable])
     cmd += [__file__, "--worker", "--backbone", backbone, "--data", str(data), "--out", str(out), "--batch", str(args.batch),
             "--steps", str(args.steps), "--warmup", str(args.warmup), "--mode", args.mode]
     threads = args.threads or max(1, (os.cpu_count() or 1) // procs)
@@ -77,7 +78,8 @@ def run(backbone: str, procs: int, args, data: Path, tmp: Path) -> dict:
         raise SystemExit(f"{backbone} x{procs} failed:\n{done.stderr[-3000:]}")
     times = json.loads((out / "times.json").read_text())
     step = statistics.median(times)
-    return {"backbone": backbone, "processes": procs, "threads_per_process": threads, "batch_per_process": args.batch, "mode": args.mode,
+    return {"backbone": backbone, "processes": procs, "threads_per_process": threads, "batch_per_process": args.batch,
+            "mode": args.mode,
             "crop": list(args.crop), "median_step_s": round(step, 3), "pairs_per_s": round(args.batch * procs / step, 3),
             "steps_timed": len(times), "wall_s": round(time.monotonic() - t, 1)}
 

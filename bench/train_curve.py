@@ -50,4 +50,5 @@ for i in range(3):
     with torch.no_grad():
         d = m(s["left"][None], s["right"][None])[0, 0]
     gt = s["disp"][0]
-    print("gt", round(float(gt.mean()), 2), round(float(gt.max()), 2), "pred", round(float(d.min()), 2), round(float(d.mean()), 2), round(float(d.max()), 2))
+    print("gt", round(float(gt.mean()), 2), round(float(gt.max()), 2), "pred", round(
+        float(d.min()), 2), round(float(d.mean()), 2), round(float(d.max()), 2))

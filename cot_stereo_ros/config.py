@@ -32,7 +32,7 @@ def _config_dirs() -> list[Path]:
 
 
 def config_path(name: str) -> Path:
-    """Path of a shipped config file, e.g. ``config_path("train.yaml")``."""
+    """Path of a shipped config file, by name (e.g. "train.yaml")."""
     for d in _config_dirs():
         p = d / name
         if p.is_file():

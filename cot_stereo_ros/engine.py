@@ -235,7 +235,8 @@ class StereoEngine:
 
     ``checkpoint``: a checkpoint path, a :class:`StereoModel`, None for the shipped default
     weights, or (backend onnxruntime) a ``.onnx`` file written by :func:`export_onnx`. A model
-    object is used as is: the engine moves it to ``device`` and puts it in eval mode. ``backend``: "torch" | "onnxruntime" (``onnx_path`` optional, see module doc).
+    object is used as is: the engine moves it to ``device`` and puts it in eval mode.
+    ``backend``: "torch" | "onnxruntime" (``onnx_path`` optional, see module doc).
     ``device``: "cpu" | "cuda" | "cuda:N" | "auto" (torch backend).
     ``precision`` (torch backend): "auto" (fp16 autocast on CUDA, float32 on the CPU), "fp32",
     "bf16" (autocast: convolutions in bfloat16; on CPUs with native bf16 (AVX512-BF16/AMX)
@@ -339,7 +340,7 @@ class StereoEngine:
         return self._lock
 
     def weights(self) -> dict[str, torch.Tensor]:
-        """A copy of the network's weights (torch backend), taken between two inferences."""
+        """A copy of the served network's parameters and buffers (torch backend), taken between two inferences."""
         if self.model is None or self._onnx is not None:
             raise ValueError("the network's weights are only reachable with backend='torch'")
         with self._lock:

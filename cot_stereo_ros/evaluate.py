@@ -6,7 +6,8 @@
 
 The folder is any layout ``data.readers`` knows (KITTI 2012/2015, Middlebury, Scene Flow, our
 synthetic folders). The network is the shipped default checkpoint unless ``--checkpoint`` is given,
-run through ``engine.StereoEngine`` (at ``--scale`` of the input resolution: the node's speed knob); the baselines come from ``baselines``. All methods are scored
+run through ``engine.StereoEngine`` (at ``--scale`` of the input resolution: the node's speed knob); the
+baselines come from ``baselines``. All methods are scored
 by ``metrics`` (invalid estimates KITTI-filled, density reported) and printed side by side.
 The occlusion columns score the network's occlusion map, and for the baselines their invalid
 pixels read as "occluded", against the true mask where the dataset has one.
@@ -237,7 +238,8 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
             d, occ = run(pair)
             ms = 1000.0 * (time.perf_counter() - t0)
             if d.shape != pair.disp.shape:
-                raise EvaluateError(f"{m} returned a {d.shape[1]}x{d.shape[0]} map for a {pair.disp.shape[1]}x{pair.disp.shape[0]} pair")
+                raise EvaluateError(
+                    f"{m} returned a {d.shape[1]}x{d.shape[0]} map for a {pair.disp.shape[1]}x{pair.disp.shape[0]} pair")
             s = disparity_metrics(d, pair.disp, valid=pair.valid, occ=pair.occ)
             if occ is not None and pair.occ is not None:
                 s.update(occlusion_metrics(occ, pair.occ, valid=pair.valid))

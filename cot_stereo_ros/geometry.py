@@ -73,7 +73,8 @@ class CameraModel:
         if self.width <= 0 or self.height <= 0:
             raise GeometryError(f"{name} has an empty image size {self.width}x{self.height}")
         if not (self.P[0, 0] > 0 and self.P[1, 1] > 0):
-            raise GeometryError(f"{name} P has no focal length (P[0,0]={self.P[0, 0]:g}, P[1,1]={self.P[1, 1]:g}): not calibrated")
+            raise GeometryError(
+                f"{name} P has no focal length (P[0,0]={self.P[0, 0]:g}, P[1,1]={self.P[1, 1]:g}): not calibrated")
         if not np.all(np.isfinite(self.P)) or not np.all(np.isfinite(self.K)) or not np.all(np.isfinite(self.D)):
             raise GeometryError(f"{name} has non-finite calibration values")
 
@@ -177,7 +178,8 @@ class StereoRig:
             cxi = cx - cx_offset * i
             P = np.array([[f, 0, cxi, -f * baseline * i], [0, f, cy, 0], [0, 0, 1, 0]], dtype=np.float64)
             R = cv2.Rodrigues(np.array([0.3, 1.0, 0.2]) * np.deg2rad(rotation_deg) * sign / np.linalg.norm([0.3, 1.0, 0.2]))[0]
-            K = np.array([[f * 1.01, 0, cxi + 1.5 * sign], [0, f * 0.99, cy - 1.0], [0, 0, 1]]) if (np.any(D) or rotation_deg) else P[:, :3].copy()
+            K = np.array([[f * 1.01, 0, cxi + 1.5 * sign], [0, f * 0.99, cy - 1.0], [0, 0, 1]]
+                         ) if (np.any(D) or rotation_deg) else P[:, :3].copy()
             cams.append(CameraModel(int(width), int(height), K, D.copy(), R, P))
         return cls(cams[0], cams[1])
 

@@ -308,4 +308,3 @@ class LatestSlot(Generic[T]):
     def pending(self) -> bool:
         """Whether an item waits to be taken."""
         return self._has_item
-

@@ -28,7 +28,8 @@ def build_datasets(ds_cfg: dict, proxy_cfg: dict | None = None):
 
         kw = dict(cfg=ds_cfg.get("synthetic") or {}, domain=ds_cfg.get("domain"))
         parts = [SyntheticStereoDataset(int(ds_cfg["pairs"]), seed=int(ds_cfg["seed"]), **kw)]
-        val = SyntheticStereoDataset(int(ds_cfg["val_pairs"]), seed=int(ds_cfg["seed"]) + 1, **kw) if ds_cfg["val_pairs"] else None
+        val = SyntheticStereoDataset(int(ds_cfg["val_pairs"]), seed=int(
+            ds_cfg["seed"]) + 1, **kw) if ds_cfg["val_pairs"] else None
     else:
         from .data.datasets import FolderStereoDataset
 

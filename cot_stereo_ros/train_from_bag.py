@@ -26,6 +26,7 @@ import numpy as np
 
 from cot_stereo_ros.cli_common import run_cli
 
+
 class AdaptError(ValueError):
     """A train_from_bag run that cannot go ahead (too few pairs, bad init, bad option)."""
 
@@ -77,20 +78,29 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--right-info", default=None, help="right camera_info topic")
     g = p.add_argument_group("pairing and rectification")
     g.add_argument("--sync", choices=("exact", "approximate"), default=None,
-                   help=f"pair by identical header stamps, or stamps within --tolerance (default: {D['sync.mode']}; config sync.mode)")
-    g.add_argument("--tolerance", type=float, default=None, help=f"approximate sync tolerance in seconds (default: {D['sync.tolerance_s']}; config sync.tolerance_s)")
+                   help=f"pair by identical header stamps, or stamps within --tolerance (default: {D['sync.mode']}; "
+                        "config sync.mode)")
+    g.add_argument("--tolerance", type=float, default=None,
+                   help=f"approximate sync tolerance in seconds (default: {D['sync.tolerance_s']}; config sync.tolerance_s)")
     g.add_argument("--rectify", choices=("auto", "always", "never"), default=None,
                    help=f"auto: rectify when camera_info has distortion or R != I (default: {D['rectify']}; config rectify)")
     g = p.add_argument_group("frame selection")
-    g.add_argument("--start", type=float, default=None, help=f"skip the first START seconds of the bag (default: {D['select.start_s']}; config select.start_s)")
-    g.add_argument("--end", type=float, default=None, help=f"stop at END seconds from the start of the bag (default: {D['select.end_s']}; config select.end_s)")
-    g.add_argument("--rate", type=float, default=None, help=f"keep at most RATE pairs per second (default: {D['select.rate_hz']}; config select.rate_hz)")
+    g.add_argument("--start", type=float, default=None,
+                   help=f"skip the first START seconds of the bag (default: {D['select.start_s']}; config select.start_s)")
+    g.add_argument("--end", type=float, default=None,
+                   help=f"stop at END seconds from the start of the bag (default: {D['select.end_s']}; config select.end_s)")
+    g.add_argument("--rate", type=float, default=None,
+                   help=f"keep at most RATE pairs per second (default: {D['select.rate_hz']}; config select.rate_hz)")
     g.add_argument("--min-change", type=float, default=None,
-                   help=f"skip near-duplicate pairs (vehicle stopped): mean grey-level change below this (default: {D['select.min_change']}; config select.min_change)")
-    g.add_argument("--max-pairs", type=int, default=None, help=f"extract at most this many pairs (default: {D['select.max_pairs']}; config select.max_pairs)")
-    g.add_argument("--scale", type=float, default=None, help=f"resize pairs by this factor before training (default: {D['scale']}; config scale)")
+                   help=f"skip near-duplicate pairs (vehicle stopped): mean grey-level change below this "
+                        f"(default: {D['select.min_change']}; config select.min_change)")
+    g.add_argument("--max-pairs", type=int, default=None,
+                   help=f"extract at most this many pairs (default: {D['select.max_pairs']}; config select.max_pairs)")
+    g.add_argument("--scale", type=float, default=None,
+                   help=f"resize pairs by this factor before training (default: {D['scale']}; config scale)")
     g = p.add_argument_group("cache")
-    g.add_argument("--cache", default=None, help="pair cache folder (default: $COT_STEREO_CACHE or ~/.cache/cot_stereo_ros/pairs; config cache)")
+    g.add_argument("--cache", default=None,
+                   help="pair cache folder (default: $COT_STEREO_CACHE or ~/.cache/cot_stereo_ros/pairs; config cache)")
     g.add_argument("--rebuild-cache", action="store_true", help="extract again even if a complete cache exists")
     g = p.add_argument_group("training budget (the rest: --set train.<config/train.yaml key>=VALUE)")
     g.add_argument("--steps", default=None,
@@ -99,12 +109,15 @@ def build_parser() -> argparse.ArgumentParser:
                         f"(default: {D['steps']}; config steps)")
     g.add_argument("--time-budget", type=float, default=None,
                    help=f"training time budget in seconds (default: {D['time_budget_s']}; config time_budget_s)")
-    g.add_argument("--batch-size", type=int, default=None, help=f"pairs per step (default: {D['train.data.batch_size']}; config train.data.batch_size)")
+    g.add_argument("--batch-size", type=int, default=None,
+                   help=f"pairs per step (default: {D['train.data.batch_size']}; config train.data.batch_size)")
     g.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"), default=None,
                    help=f"random training crop (default: {D['train.data.crop']}; config train.data.crop)")
-    g.add_argument("--device", default=None, help=f"auto | cpu | cuda | cuda:N (default: {D['train.device']}; config train.device)")
+    g.add_argument("--device", default=None,
+                   help=f"auto | cpu | cuda | cuda:N (default: {D['train.device']}; config train.device)")
     g.add_argument("--val-fraction", type=float, default=None,
-                   help=f"fraction of the drive (its end) held out for the report (default: {D['val_fraction']}; config val_fraction)")
+                   help=f"fraction of the drive (its end) held out for the report (default: {D['val_fraction']}; "
+                        "config val_fraction)")
     g = p.add_argument_group("configuration")
     g.add_argument("--config", default=None, help="a YAML file overriding config/train_from_bag.yaml")
     g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -548,8 +561,10 @@ def report_markdown(r: dict[str, Any]) -> str:
         b, a = r["before"], r["after"]
         lines += ["", f"## Held-out photometric error ({b['pairs']} pairs)", "",
                   "| | before | after |", "|---|---|---|",
-                  f"| mean abs(L - warp(R, d)), in view, grey levels | {_num(b['photometric_l1_in_view'])} | {_num(a['photometric_l1_in_view'])} |",
-                  f"| same, pixels passing the left-right check | {_num(b['photometric_l1_non_occluded'])} | {_num(a['photometric_l1_non_occluded'])} |",
+                  f"| mean abs(L - warp(R, d)), in view, grey levels | {_num(b['photometric_l1_in_view'])} | "
+                  f"{_num(a['photometric_l1_in_view'])} |",
+                  f"| same, pixels passing the left-right check | {_num(b['photometric_l1_non_occluded'])} | "
+                  f"{_num(a['photometric_l1_non_occluded'])} |",
                   f"| fraction failing the left-right check | {b['occluded_fraction']:.3f} | {a['occluded_fraction']:.3f} |",
                   "", "![before/after](before_after.png)"]
     lines += ["", "## Loss", "", "![loss](loss_curve.png)", ""]

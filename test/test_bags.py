@@ -242,7 +242,8 @@ def test_uncalibrated_camera_info(tmp_path):
     p = tmp_path / "uncal.bag"
     with BagWriter(p, "ros1") as w:
         for side, img in (("left", FRAMES[0][0]), ("right", FRAMES[0][1])):
-            w.write(f"/s/{side}/camera_info", 0, "sensor_msgs/msg/CameraInfo", {"header": header(0, side), "width": W, "height": H})
+            w.write(f"/s/{side}/camera_info", 0, "sensor_msgs/msg/CameraInfo",
+                    {"header": header(0, side), "width": W, "height": H})
             w.write(f"/s/{side}/image_raw", 1, IMAGE, {"header": header(0, side), **encode_image(img, "rgb8")})
     with pytest.raises(BagError, match="not calibrated .*--rectify never"):
         extract_pairs([p], **QUIET)

@@ -119,7 +119,8 @@ def test_rosbags_message_objects():
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_JAZZY)
-    Image, Header, Time = ts.types["sensor_msgs/msg/Image"], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    Image, Header = ts.types["sensor_msgs/msg/Image"], ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
     m = Image(header=Header(stamp=Time(sec=1, nanosec=2), frame_id="cam"), **encode_image(RGB, "bgr8", row_padding=2))
     raw = ts.serialize_cdr(m, "sensor_msgs/msg/Image")
     back = ts.deserialize_cdr(raw, "sensor_msgs/msg/Image")

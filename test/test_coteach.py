@@ -49,8 +49,6 @@ class LayeredPairs(Dataset):
                 "valid": torch.ones(1, h, w, dtype=torch.bool), "occ": t(occ)[None]}
 
 
-
-
 def batch_of(ds: Dataset, idx) -> dict[str, torch.Tensor]:
     samples = [ds[i] for i in idx]
     return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}

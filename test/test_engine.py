@@ -9,8 +9,6 @@ from cot_stereo_ros.engine import StereoEngine, StereoOutput, export_onnx
 from cot_stereo_ros.models import CheckpointError, StereoModel, build_model, save_checkpoint
 
 
-
-
 def _active(model: StereoModel, seed: int = 0) -> StereoModel:
     """Perturb every parameter (zero-initialised heads included) so every path carries signal."""
     g = torch.Generator().manual_seed(seed)
@@ -35,6 +33,7 @@ def _pair(h=45, w=83, n=None, seed=0, shift=6):
 
 class _Const(StereoModel):
     """Disparity = 4 px everywhere in network pixels (to check scale handling)."""
+
     name = "const"
     size_divisor = 8
 
@@ -138,7 +137,7 @@ def test_checkpoint_path_and_describe(tmp_path, fast_model):
 
 
 @pytest.mark.parametrize("name,kw,hw,occ", [("fast", {"max_disp": 48}, (45, 83), "range"),
-                                         ("leastereo", {"max_disp": 24}, (24, 48), "none")])
+                                            ("leastereo", {"max_disp": 24}, (24, 48), "none")])
 def test_onnxruntime_matches_torch(tmp_path, name, kw, hw, occ):
     torch.manual_seed(1)
     model = _active(build_model(name, **kw), seed=1)

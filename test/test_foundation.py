@@ -89,14 +89,15 @@ def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
 
 
 def test_trainer_start_clears_a_killed_writers_temporary(tmp_path):
-    """kill -9 during a checkpoint write leaves .state.pt.PID.XXXX.tmp: the next run in that folder removes it."""
+    """A kill -9 during a checkpoint write leaves .state.pt.PID.XXXX.tmp: the next run in that folder removes it."""
     import signal
     import subprocess
     import sys
     import time
 
     code = ("import sys, time; from cot_stereo_ros.fileio import atomic_write\n"
-            "with atomic_write(sys.argv[1]) as f:\n    f.write(b'half'); f.flush(); print('writing', flush=True); time.sleep(60)\n")
+            "with atomic_write(sys.argv[1]) as f:\n"
+            "    f.write(b'half'); f.flush(); print('writing', flush=True); time.sleep(60)\n")
     proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "state.pt")], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "writing"
     proc.send_signal(signal.SIGKILL)

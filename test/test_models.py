@@ -12,7 +12,6 @@ from cot_stereo_ros.models import (CheckpointError, StereoModel, available_backb
 from cot_stereo_ros.models.checkpoint import read_checkpoint
 
 
-
 SMALL = {"fast": {"max_disp": 32}, "leastereo": {"max_disp": 24}}
 
 
@@ -77,7 +76,8 @@ def test_padding_crops_back_exactly(name):
 
 
 class _Coords(StereoModel):
-    """predict() returns the x coordinate: the crop must keep the top-left corner."""
+    """The prediction is the x coordinate: the crop must keep the top-left corner."""
+
     size_divisor = 16
 
     def __init__(self):
@@ -173,7 +173,8 @@ def test_checkpoint_errors_name_file_and_problem(tmp_path):
     data = torch.load(good, weights_only=True)
     torch.save({**data, "backbone": "resnet"}, tmp_path / "unk.pt")
     cases["unknown backbone"] = (tmp_path / "unk.pt", "unknown backbone 'resnet'")
-    torch.save({**data, "config": {**data["config"], "refine_channels": 2 * data["config"]["refine_channels"]}}, tmp_path / "mism.pt")
+    doubled = 2 * data["config"]["refine_channels"]
+    torch.save({**data, "config": {**data["config"], "refine_channels": doubled}}, tmp_path / "mism.pt")
     cases["mismatched"] = (tmp_path / "mism.pt", "do not match")
     torch.save({**data, "version": 99}, tmp_path / "future.pt")
     cases["future version"] = (tmp_path / "future.pt", "version")

@@ -8,7 +8,6 @@ from cot_stereo_ros.occlusion import (estimate_occlusion, fuse_left_right, left_
                                       range_map_occlusion)
 
 
-
 H, W = 40, 96
 Y1, Y2, X1, X2 = 10, 30, 40, 70  # the box in the LEFT view
 

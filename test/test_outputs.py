@@ -76,7 +76,7 @@ def test_invalid_pixels_nan_depth_and_excluded_from_window():
 
 def test_nothing_valid_gives_an_empty_window():
     assert valid_window(np.zeros((4, 5), bool)) == {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0,
-                                                      "do_rectify": False}
+                                                    "do_rectify": False}
 
 
 def test_missing_camera_info_still_gives_disparity_with_f_t_zero_and_no_depth():

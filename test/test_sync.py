@@ -35,6 +35,7 @@ def test_message_older_than_emitted_set_is_stale_sets_never_cross():
     assert sync.add("left", 102 * MS, "L102") == []  # newer than L100 but older than the set
     assert sync.stats.dropped_stale == 1 and sync.stats.resets == 0
 
+
 def test_exact_mode_ignores_close_but_unequal_stamps():
     sync = StereoSynchronizer(mode="exact")
     assert sync.add("left", 100 * MS, "L") == []

@@ -182,7 +182,8 @@ def test_domains_and_config_errors():
     b = render_pair(11, SMALL, domain="shifted")
     assert b.domain == "shifted" and a.domain == "default"
     assert not np.array_equal(a.left, b.left)
-    assert synthetic_config({"domain": "shifted"})["photometric"]["noise_sigma"] != synthetic_config()["photometric"]["noise_sigma"]
+    assert synthetic_config({"domain": "shifted"})["photometric"]["noise_sigma"] != synthetic_config()[
+                            "photometric"]["noise_sigma"]
     with pytest.raises(ConfigError, match="unknown synthetic domain"):
         render_pair(0, SMALL, domain="mars")
     with pytest.raises(ConfigError, match="unknown config key"):

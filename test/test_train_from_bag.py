@@ -198,7 +198,7 @@ def bad_bags(tmp_path_factory):
                            ("/s/right/image", 0, encode_image(_img(w=40), "rgb8"))])
     b["encoding"] = tmp / "encoding.bag"
     _write(b["encoding"], [(f"/s/{s}/image", 0, {"height": 2, "width": 2, "encoding": "nv21", "step": 2,
-                                                  "data": np.zeros(6, np.uint8)}) for s in ("left", "right")])
+                                                 "data": np.zeros(6, np.uint8)}) for s in ("left", "right")])
     b["nosync"] = tmp / "nosync.bag"
     _write(b["nosync"], [("/s/left/image", i * 100_000_000, encode_image(_img(), "rgb8")) for i in range(3)]
            + [("/s/right/image", i * 100_000_000 + 40_000_000, encode_image(_img(), "rgb8")) for i in range(3)])

@@ -23,8 +23,6 @@ TINY = ["model.options={max_disp: 16}", "data.batch_size=4", "data.crop=null", "
         "optim.lr=1e-3", "log.every=1", "log.progress=false", "log.tensorboard=false", "log.val_at_start=false"]
 
 
-
-
 def tiny_cfg(*extra: str) -> dict:
     return load_config("train.yaml", overrides=[*TINY, *extra])
 

@@ -3,7 +3,8 @@
 ``OnlineLearner(engine, settings)`` runs in a thread of its own beside the node's inference
 worker. The node offers it every ``every_n_frames``-th frame it publishes; the learner
 
-1. **admits** the pair (after every ``step.steps_per_admission`` steps, the newest frame offered) into a :class:`~.reservoir.PairReservoir` (at the engine's inference
+1. **admits** the pair (after every ``step.steps_per_admission`` steps, the newest frame offered)
+   into a :class:`~.reservoir.PairReservoir` (at the engine's inference
    scale; near-duplicates skipped; every few pairs held out), computing its SGBM proxy labels once;
    (the labelling runs outside the engine's lock: a second of SGBM at 1242x375 would otherwise hold
    a frame back that long; it counts against the share);

@@ -115,13 +115,14 @@ def open_bags(paths: Sequence[str | Path]):
         reader = AnyReader(bag_paths, default_typestore=get_typestore(Stores.ROS2_JAZZY))
         reader.open()
     except Exception as exc:  # AnyReaderError, or the storage backends' own (sqlite3, struct, yaml...)
-        what = _one_line(exc) if isinstance(exc, (AnyReaderError, FileNotFoundError)) else f"{type(exc).__name__}: {_one_line(exc)}"
+        known = isinstance(exc, (AnyReaderError, FileNotFoundError))
+        what = _one_line(exc) if known else f"{type(exc).__name__}: {_one_line(exc)}"
         raise BagError(f"{names}: cannot open bag (corrupted or truncated?): {what.rstrip('.')}; {fix}") from None
     return reader
 
 
 def topic_table(reader: Any) -> dict[str, tuple[str, int]]:
-    """topic -> (msgtype, message count) over all connections."""
+    """Map each topic to (msgtype, message count) over all connections."""
     out: dict[str, tuple[str, int]] = {}
     for c in reader.connections:
         typ, n = out.get(c.topic, (c.msgtype, 0))
@@ -266,7 +267,8 @@ def discover_topics(table: dict[str, tuple[str, int]], left: str | None = None, 
                        f"{images[left][1]} + {images[right][1]} messages")
         if len(pairs) > 1:
             others = ", ".join(p[0] for p in pairs[1:])
-            reasons.append(f"preferred over the same camera's {others} (rectified first, then lossless Image over CompressedImage)")
+            reasons.append(
+                f"preferred over the same camera's {others} (rectified first, then lossless Image over CompressedImage)")
     msgtype = table[left][0]
 
     if left_info:
@@ -368,7 +370,9 @@ class ExtractReport:
             lines.append(f"skipped {self.undecodable} messages that could not be decoded")
         lines.extend(self.corrupted)
         if self.corrupted and self.messages_total > self.messages_read:
-            lines.append(f"{self.messages_total - self.messages_read} of {self.messages_total} messages of the chosen topics were unreadable")
+            lines.append(
+                f"{self.messages_total - self.messages_read} of {self.messages_total} messages of the chosen topics "
+                "were unreadable")
         return lines
 
 
@@ -469,7 +473,8 @@ class BagSource:
                 step *= 2
                 if restart > int(self.reader.end_time):
                     break
-        rep.corrupted.append(f"warning: read {rep.messages_read} of {total} messages; the rest of the bag is unreadable and was skipped")
+        rep.corrupted.append(
+            f"warning: read {rep.messages_read} of {total} messages; the rest of the bag is unreadable and was skipped")
         self.log(rep.corrupted[-1])
 
     def _first_infos(self) -> dict[str, Any]:

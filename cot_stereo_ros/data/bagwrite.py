@@ -92,7 +92,8 @@ def build_msg(typestore: Any, msgtype: str, fields: Mapping[str, Any] | None = N
                 dtype = _BASE_DTYPES[sub_spec[0]]
                 value = np.zeros(length if kind == 3 else 0, dtype) if not found else np.asarray(value, dtype=dtype).reshape(-1)
             elif not found:
-                value = [build_msg(typestore, sub_spec, {}) for _ in range(length if kind == 3 else 0)] if int(sub_kind) == 2 else []
+                n = length if kind == 3 else 0
+                value = [build_msg(typestore, sub_spec, {}) for _ in range(n)] if int(sub_kind) == 2 else []
             else:
                 value = [build_msg(typestore, sub_spec, v) if isinstance(v, Mapping) else v for v in value]
         values[name] = value
@@ -208,7 +209,8 @@ def default_topics(ns: str = "/stereo", raw: bool = False, compressed: bool = Fa
     )
 
 
-def raw_rig(rig: StereoRig, distortion: tuple[float, ...] = DEFAULT_DISTORTION, rotation_deg: float = DEFAULT_ROTATION_DEG) -> StereoRig:
+def raw_rig(rig: StereoRig, distortion: tuple[float, ...] = DEFAULT_DISTORTION,
+            rotation_deg: float = DEFAULT_ROTATION_DEG) -> StereoRig:
     """The same rectified geometry (P matrices) seen through lenses with ``distortion`` and a small
     rectifying rotation: images written with it are raw and ``rig.rectify`` recovers them."""
     axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
@@ -292,7 +294,8 @@ def write_drive(
     return topics
 
 
-def drive_frames(n_frames: int, seed: int = 0, cfg: Mapping[str, Any] | None = None) -> Iterator[tuple[np.ndarray, np.ndarray, StereoRig]]:
+def drive_frames(n_frames: int, seed: int = 0,
+                 cfg: Mapping[str, Any] | None = None) -> Iterator[tuple[np.ndarray, np.ndarray, StereoRig]]:
     """(left, right, rig) of a synthetic drive from ``data.synthetic.render_drive``."""
     from cot_stereo_ros.data.synthetic import render_drive
 

@@ -214,7 +214,8 @@ class FolderReader:
         e = self.entries[i]
         left, right = read_image(e.left), read_image(e.right)
         if left.shape != right.shape:
-            raise DatasetError(f"{e.left.name} is {left.shape[1]}x{left.shape[0]} but {e.right.name} is {right.shape[1]}x{right.shape[0]}")
+            raise DatasetError(
+                f"{e.left.name} is {left.shape[1]}x{left.shape[0]} but {e.right.name} is {right.shape[1]}x{right.shape[0]}")
         return left, right
 
     def __getitem__(self, i: int) -> StereoPair:
@@ -242,7 +243,8 @@ class FolderReader:
             else:  # pragma: no cover - entries are built here
                 raise DatasetError(f"{e.disp}: unknown disparity kind {e.kind!r}")
             if disp.shape != left.shape[:2]:
-                raise DatasetError(f"{e.disp.name} is {disp.shape[1]}x{disp.shape[0]} but {e.left.name} is {left.shape[1]}x{left.shape[0]}")
+                raise DatasetError(
+                    f"{e.disp.name} is {disp.shape[1]}x{disp.shape[0]} but {e.left.name} is {left.shape[1]}x{left.shape[0]}")
             if e.occ is not None and e.occ.is_file():
                 m = cv2.imread(str(e.occ), cv2.IMREAD_GRAYSCALE)
                 if m is None or m.shape != disp.shape:
@@ -405,7 +407,8 @@ def detect_layout(root: str | Path) -> str:
     base = _kitti_base(root)
     if (base / "image_2").is_dir() and (base / "image_3").is_dir():
         return "kitti2015"
-    if ((base / "colored_0").is_dir() and (base / "colored_1").is_dir()) or ((base / "image_0").is_dir() and (base / "image_1").is_dir()):
+    if (((base / "colored_0").is_dir() and (base / "colored_1").is_dir())
+            or ((base / "image_0").is_dir() and (base / "image_1").is_dir())):
         return "kitti2012"
     if _first_dir(root, "frames_cleanpass", "frames_finalpass") is not None:
         return "sceneflow"
@@ -489,6 +492,7 @@ def save_motorcycle_folder(root: str | Path) -> Path:
 
 __all__: Sequence[str] = (
     "DatasetError", "FolderReader", "StereoPair", "LAYOUTS", "detect_layout", "open_folder", "read_pfm", "write_pfm",
-    "read_image", "write_image", "read_kitti_disparity", "read_middlebury_calib", "write_kitti_disparity", "save_synthetic_folder",
+    "read_image", "write_image", "read_kitti_disparity", "read_middlebury_calib", "write_kitti_disparity",
+    "save_synthetic_folder",
     "save_motorcycle_folder",
 )

@@ -298,7 +298,7 @@ def _bboxes(layers: list[_Layer], cam_x: float, rig: StereoRig) -> list[Any]:
 def _zbuffer(layers: list[_Layer], forms: _ViewForms, cam_x: float, rig: StereoRig):
     """Per-pixel nearest layer of one view: (disparity HxW float32, layer id HxW int32 with -1 =
     sky, per-layer bounding boxes)."""
-    W, H, f, cx, cy = rig.width, rig.height, rig.fx, rig.cx, rig.cy
+    W, H = rig.width, rig.height
     disp = np.zeros((H, W), np.float32)
     ids = np.full((H, W), -1, np.int32)
     boxes = [bb if ok else None for bb, ok in zip(_bboxes(layers, cam_x, rig), forms.ok)]
@@ -518,7 +518,8 @@ def _road_decal(col: np.ndarray, forms: _ViewForms, i: int, x: np.ndarray, y: np
     rh, period, duty = p["rh"], p["period"], p["duty"]
     if p.get("shadow_map") is not None:
         m, v_lo, res = p["shadow_map"]
-        mult = _remap_flat(m, (u / np.float32(res)).astype(np.float32), ((v - np.float32(v_lo)) / np.float32(res)).astype(np.float32))
+        mult = _remap_flat(m, (u / np.float32(res)).astype(np.float32),
+                           ((v - np.float32(v_lo)) / np.float32(res)).astype(np.float32))
         mult = mult.reshape(-1)
         col = [c * mult for c in col]
     if not p["edges"]:
@@ -707,7 +708,7 @@ def _pool() -> Any:
 
 
 def render_views(world: World, rig: StereoRig, R_cw: np.ndarray, C: np.ndarray, time_s: float, bank: TextureBank,
-            lod_bias: float, post: Sequence[Any] | None = None, threads: int = 2):
+                 lod_bias: float, post: Sequence[Any] | None = None, threads: int = 2):
     """Both views (z-buffer, shading, optional per-view ``post`` on the radiance), the left one on
     a worker thread when ``threads`` > 1 (numpy and OpenCV release the GIL), then the occlusion."""
     B = rig.baseline

@@ -177,7 +177,8 @@ class _Builder:
         return dict(
             texture=name,
             density=_uni(rng, app["texture_density"]) * scale,
-            rotation=float(rng.choice([0.0, 0.0, math.pi / 2, rng.uniform(-0.3, 0.3)])) if cls in ("clutter", "floating", "sign") else 0.0,
+            rotation=float(rng.choice([0.0, 0.0, math.pi / 2, rng.uniform(-0.3, 0.3)])
+                           ) if cls in ("clutter", "floating", "sign") else 0.0,
             offset=(float(rng.uniform(0, 4096)), float(rng.uniform(0, 4096))),
             colour=(tint * _uni(rng, app["brightness"])).astype(np.float32),
             saturation=_uni(rng, app["saturation"]),
@@ -335,7 +336,7 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
         leaves = b.material("vegetation")
         for yaw in (_uni(rng, [-0.6, 0.6]), _uni(rng, [0.9, 2.2])):
             params = tuple(float(p) for _ in range(4) for p in (rng.uniform(0.05, 0.25), rng.uniform(-6, 6),
-                                                                  rng.uniform(-6, 6), rng.uniform(0, 2 * math.pi)))
+                                                                rng.uniform(-6, 6), rng.uniform(0, 2 * math.pi)))
             b.quad_facing([x, walk_y - ht - ch / 2 + 0.5, z], cw, ch, yaw, "vegetation", leaves, shape="blob",
                           shape_params=params)
     for _ in range(_int(rng, sc["fences"])):
@@ -503,7 +504,7 @@ def _draw_cameras(rng: np.random.Generator, cfg: Mapping[str, Any]) -> tuple[Cam
             g = g * np.clip(1.0 + rng.normal(0, float(p["right_gain_std"]), 3), 0.5, 1.5).astype(np.float32)
             e = e * _uni(rng, p["right_exposure"])
         cams.append(CameraResponse(e, g, _uni(rng, p["vignetting"]), _uni(rng, p["blur_sigma"]),
-                            _uni(rng, p["noise_sigma"]), _uni(rng, p["gamma"])))
+                                   _uni(rng, p["noise_sigma"]), _uni(rng, p["gamma"])))
     return cams[0], cams[1]
 
 
@@ -513,7 +514,7 @@ def _frame_sample(world: World, rig: StereoRig, cams, R_cw, C, time_s, rng_noise
     rngs = rng_noise.spawn(2)  # one noise stream per view: deterministic whichever thread runs first
     post = [lambda img, k=k: expose(img, cams[k], rig, rngs[k], scale) for k in range(2)]
     left, right, dl, dr, occ = render_views(world, rig, R_cw, C, time_s, bank, float(cfg["lod_bias"]), post,
-                                       int(cfg.get("threads", 2)))
+                                            int(cfg.get("threads", 2)))
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = R_cw, C
     return StereoSample(left, right, dl, dr, occ, rig, seed, frame, cfg["domain"], pose)

@@ -89,7 +89,8 @@ PARAMS: dict[str, _Spec] = {
                    "rescaled to the input resolution, so f and the published disparity stay consistent", True,
                    range=(0.1, 1.0)),
     "precision": _Spec("torch backend: auto (fp16 autocast on CUDA, float32 on the CPU), fp32, bf16 (convolutions "
-                       "in bfloat16; needs a CPU with AVX512-BF16/AMX or CUDA) or fp16 (CUDA)", True,
+                       "in bfloat16; needs a CPU with AVX512-BF16/AMX or CUDA) or fp16 (CUDA); backend onnxruntime: "
+                       "int8 (quantised convolutions, built per image size and cached, or onnx_path)", True,
                        PRECISIONS),
     "fill_inconsistent": _Spec("replace the disparity of pixels that fail the left-right consistency check "
                                "(occluded bands, mismatches) by their background row neighbour; runs the "
@@ -368,7 +369,7 @@ class DisparityNode(Node):
 
     @property
     def learner(self) -> Any:
-        """The online learner (None until adaptation was first enabled)."""
+        """The online learner, or None until adaptation was first enabled."""
         return self._learner
 
     def _reset_adaptation(self) -> None:
@@ -436,7 +437,8 @@ class DisparityNode(Node):
         sync = self._sync
         sync_txt = f"{sync.mode}" + (f" (tolerance {sync.tolerance:g} s)" if sync.mode == "approximate" else "")
         outs = ", ".join(self.publishers_by_output[n].topic_name for n in OUTPUTS if n in self._settings.outputs)
-        return (f"disparity_node ready: model {model}; {self._profile.summary()}; disparity range {self._settings.options.disparity_range:g} px; "
+        return (f"disparity_node ready: model {model}; {self._profile.summary()}; "
+                f"disparity range {self._settings.options.disparity_range:g} px; "
                 f"inputs {self.input_topics['left_image']}, {self.input_topics['right_image']} "
                 f"({'CompressedImage' if self._compressed else 'Image'}), {self.input_topics['left_camera_info']}, "
                 f"{self.input_topics['right_camera_info']}; sync {sync_txt}, queue {sync.queue_size}; "

@@ -6,7 +6,8 @@ shared by both views are used:
 - **spatial**: one crop window (same vertical offset) and one scale ``(sx, sy)`` for both views,
   resampled back to the input size (zoom in or out: log-uniform, so the mean factor is ~1; with
   zoom-in only, the self-taught target ``sx * D`` amplifies any disparity bias of the teacher
-  step after step, which we measured to drive predictions out of range); a horizontal shift ``t`` of the right view relative to the
+  step after step, which we measured to drive predictions out of range); a horizontal shift ``t`` of
+  the right view relative to the
   left; a horizontal flip only together with a left/right swap (``L' = flip(R)``,
   ``R' = flip(L)``, target ``flip(D_R)``, mask ``flip(M_R)``). The disparity target becomes
   ``d' = sx * d(T^-1 p') + t``. Never a rotation, relative vertical shift or relative zoom.
@@ -146,7 +147,8 @@ def sample(cfg: AugmentConfig, shape: tuple[int, int, int], generator: torch.Gen
             "contrast": u(1 - cfg.contrast, 1 + cfg.contrast),
             "saturation": u(1 - cfg.saturation, 1 + cfg.saturation),
             "gamma": torch.exp(u(math.log(cfg.gamma[0]), math.log(cfg.gamma[1]))),
-            "sigma": torch.where(torch.rand(b, generator=g, device=dev) < cfg.blur_prob, u(*cfg.blur_sigma), torch.zeros(b, device=dev)),
+            "sigma": torch.where(torch.rand(b, generator=g, device=dev) < cfg.blur_prob, u(*cfg.blur_sigma),
+                                 torch.zeros(b, device=dev)),
             "gain_left": u(1 - cfg.gain, 1 + cfg.gain),
             "gain_right": u(1 - cfg.gain, 1 + cfg.gain),
             "noise_left": u(0, cfg.noise).view(b, 1, 1, 1) * torch.randn(b, 3, h, w, generator=g, device=dev),

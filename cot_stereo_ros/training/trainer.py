@@ -307,7 +307,8 @@ class _StopFlag:
 # ----------------------------------------------------------------------------- validation
 
 
-def validate(net: torch.nn.Module, val_set: Dataset, device: torch.device, max_pairs: int | None = None) -> dict[str, float] | None:
+def validate(net: torch.nn.Module, val_set: Dataset, device: torch.device,
+             max_pairs: int | None = None) -> dict[str, float] | None:
     """EPE and D1 (%) of ``net`` over the pairs of ``val_set`` that carry ground truth (None: none do).
 
     Scored by ``metrics.disparity_metrics`` per pair and pooled by ``metrics.combine`` (pixel
