@@ -37,7 +37,7 @@ ROWS = {  # Table 1: Swap, DT, L_ph, L_sm, L_da ; paper AEPE (Scene Flow, px)
 
 
 def render(path: Path, n: int, seed: int, scale: float, crop: list[int] | None) -> None:
-    from cot_stereo_ros.data.datasets import SyntheticStereoDataset
+    from cot_stereo_ros.datasets.torch_datasets import SyntheticStereoDataset
 
     ds = SyntheticStereoDataset(n, seed=seed, cfg={"render_scale": scale}, size=tuple(crop) if crop else None)
     torch.save([ds[i] for i in range(n)], path)

@@ -17,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cot_stereo_ros.data.bags import ExtractOptions
-from cot_stereo_ros.data.bagwrite import write_drive
-from cot_stereo_ros.data.cache import build_cache
+from cot_stereo_ros.bags.reader import ExtractOptions
+from cot_stereo_ros.bags.writer import write_drive
+from cot_stereo_ros.bags.cache import build_cache
 from cot_stereo_ros.geometry import StereoRig
 
 

@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(worker(json.loads(args.worker), args.pair, args.runs, args.threads, args.block)))
         return 0
 
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     configs = _configs(args)
     results: list[list[dict]] = [[] for _ in configs]

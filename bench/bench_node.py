@@ -73,7 +73,7 @@ def _engines(args: argparse.Namespace, tmp: Path):
 
 
 def _sample(args: argparse.Namespace):
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
     return render_pair(0, {"rig": {"width": args.width, "height": args.height}})
 
 

@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 def drive_pairs(data: Path, cache_root: str | None) -> tuple[list, list]:
     """(replayed pairs, held-out pairs) of the real drive, as (left, right) uint8 RGB."""
-    from cot_stereo_ros.data.bag_dataset import split_indices
-    from cot_stereo_ros.data.bags import resolve_bag_paths
-    from cot_stereo_ros.data.cache import build_cache
+    from cot_stereo_ros.bags.dataset import split_indices
+    from cot_stereo_ros.bags.reader import resolve_bag_paths
+    from cot_stereo_ros.bags.cache import build_cache
     from cot_stereo_ros.train_from_bag import extract_options, shipped_settings
 
     cfg = shipped_settings()
@@ -153,7 +153,7 @@ def score_snapshots(snapshots: list, held: list, kitti: Path | None) -> list[dic
     """Held-out photometric error and left-right failures of each weight copy, and (with ``kitti``,
     a folder with ground truth) its D1 there with the node's defaults."""
     from cot_stereo_ros.adaptation.check import score
-    from cot_stereo_ros.data.readers import open_folder
+    from cot_stereo_ros.datasets.readers import open_folder
     from cot_stereo_ros.engine import StereoEngine
     from cot_stereo_ros.metrics import combine, disparity_metrics
 

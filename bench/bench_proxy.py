@@ -30,8 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("data", type=Path)
     args = p.parse_args(argv)
-    from cot_stereo_ros.data.readers import open_folder
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.datasets.readers import open_folder
+    from cot_stereo_ros.synthetic.scenes import render_pair
     from cot_stereo_ros.engine import StereoEngine
     from cot_stereo_ros.proxy import ProxyConfig, proxy_labels
 

@@ -48,7 +48,7 @@ METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE
 def group_folder(data: Path, group: str, scratch: Path) -> Path:
     """The dataset folder of a group (the Motorcycle pair is written to ``scratch`` first)."""
     if group == "motorcycle":
-        from cot_stereo_ros.data.readers import save_motorcycle_folder
+        from cot_stereo_ros.datasets.readers import save_motorcycle_folder
 
         return save_motorcycle_folder(scratch / "motorcycle")
     return data / "real_dev" / group
@@ -100,7 +100,7 @@ def run(data: Path, groups: list[str], configs: list[str], checkpoints: dict[str
 def run_folders(folders: dict[str, Path], configs: list[str], checkpoints: dict[str, str | None],
                 log: Callable[[str], Any] = print) -> dict[str, Any]:
     """:func:`run` on explicit ``{group name: dataset folder}``."""
-    from cot_stereo_ros.data.readers import open_folder
+    from cot_stereo_ros.datasets.readers import open_folder
     from cot_stereo_ros.metrics import combine, disparity_metrics
 
     runners = make_runners(configs, checkpoints)

@@ -27,7 +27,7 @@ def _load() -> str:
 
 
 def rate(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     render_pair(seed + 10_000, cfg, domain)  # warm-up: texture bank, atlas, config cache
     t0, c0 = time.perf_counter(), time.process_time()
@@ -38,7 +38,7 @@ def rate(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
 
 
 def _render_range(args: tuple) -> int:
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     seeds, cfg, domain = args
     for s in seeds:
@@ -67,9 +67,9 @@ def stages(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
     """One-thread time split of the renderer, stage by stage: ms per pair, process CPU time."""
     import math
 
-    import cot_stereo_ros.data.render as R_
-    import cot_stereo_ros.data.synthetic as S
-    from cot_stereo_ros.data.textures import texture_atlas, texture_bank
+    import cot_stereo_ros.synthetic.render as R_
+    import cot_stereo_ros.synthetic.scenes as S
+    from cot_stereo_ros.synthetic.textures import texture_atlas, texture_bank
 
     c = S.synthetic_config(cfg, domain)
     rig = S.make_rig(c)
@@ -108,7 +108,7 @@ def stages(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
 
 def baselines(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
     from cot_stereo_ros.baselines import BASELINES
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
     from cot_stereo_ros.metrics import combine, disparity_metrics
 
     res: dict[str, list] = {k: [] for k in BASELINES}

@@ -40,7 +40,7 @@ class TensorPairs(torch.utils.data.Dataset):
 
 
 def render(path: Path, n: int, crop: tuple[int, int]) -> None:
-    from cot_stereo_ros.data.datasets import SyntheticStereoDataset
+    from cot_stereo_ros.datasets.torch_datasets import SyntheticStereoDataset
 
     ds = SyntheticStereoDataset(n, seed=123, size=crop)
     torch.save([ds[i] for i in range(n)], path)

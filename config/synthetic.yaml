@@ -1,4 +1,4 @@
-# Procedural driving-like stereo scenes (cot_stereo_ros.data.synthetic).
+# Procedural driving-like stereo scenes (cot_stereo_ros.synthetic.scenes).
 # Lengths in metres, angles in degrees; a two-element list [lo, hi] is drawn uniformly per scene
 # (integers for counts). Pass overrides as a nested dict: render_pair(seed, {"rig": {"width": 320}}).
 rig:

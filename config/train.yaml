@@ -98,8 +98,8 @@ init:
 seed: 0
 device: auto            # auto | cpu | cuda | cuda:N
 dataset:                # what the CLI (python -m cot_stereo_ros.train) trains on; train() takes datasets
-  source: synthetic     # synthetic (procedural scenes, data/synthetic.py) | a dataset folder | a list of folders
-  layout: null          # folder layout (data.readers), null: detect
+  source: synthetic     # synthetic (procedural scenes, synthetic/scenes.py) | a dataset folder | a list of folders
+  layout: null          # folder layout (datasets.readers), null: detect
   pairs: 200            # synthetic: scenes in the training set
   val_pairs: 8          # synthetic: held-out scenes (seed + 1); folder(s): the last N pairs of the last one
   seed: 0               # synthetic scene seed

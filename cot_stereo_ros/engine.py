@@ -9,7 +9,7 @@ pixels that fail the left-right consistency check (mismatches and occlusions) ta
 their valid row neighbours (``metrics.kitti_fill``: background is extended into occluded bands),
 and those that pass it average the two views' estimates (``lr_blend``, ``occlusion.fuse_left_right``).
 
-ONNX: :func:`export_onnx` writes a graph for one padded input size (H, W rounded up to the
+ONNX: :func:`export_onnx` (``onnx_export.py``) writes a graph for one padded input size (H, W rounded up to the
 model's ``size_divisor``) with a dynamic batch axis; the engine pads the input (edge replicate,
 bottom/right, exactly as the PyTorch model pads) to that size and crops the output. Without an
 explicit ``onnx_path`` the engine exports on first use for each new size into a private temp
@@ -32,10 +32,10 @@ import torch.nn.functional as F
 
 from .choices import BACKENDS, OCCLUSION, PRECISIONS
 from .metrics import kitti_fill
-from .models import StereoModel, default_checkpoint_path, load_checkpoint
+from .models import StereoModel
 from .occlusion import estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
+from .onnx_export import ONNX_OPSET, export_onnx, model_and_meta  # noqa: F401  (export_onnx: public API here too)
 
-ONNX_OPSET = 17
 LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/BENCHMARKS.md)
 
 
@@ -102,59 +102,6 @@ def _resolve_precision(precision: str, backend: str, device: torch.device) -> st
     if precision == "bf16" and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
         raise ValueError("precision bf16: this CPU has no bfloat16 support (AVX512-BF16/AMX); use fp32")
     return precision
-
-
-def _as_model(checkpoint_or_model: str | os.PathLike | StereoModel | None) -> tuple[StereoModel, dict]:
-    if isinstance(checkpoint_or_model, StereoModel):
-        m = checkpoint_or_model
-        return m, {"backbone": m.name, "config": dict(m.config), "provenance": {}}
-    path = default_checkpoint_path() if checkpoint_or_model is None else Path(checkpoint_or_model)
-    model, meta = load_checkpoint(path)
-    meta["path"] = str(path)
-    return model, meta
-
-
-def export_onnx(checkpoint_or_model: str | os.PathLike | StereoModel, path: str | os.PathLike,
-                height: int, width: int, opset: int = ONNX_OPSET) -> Path:
-    """Export a checkpoint (or model) to ONNX for inputs of ``height`` x ``width``.
-
-    The graph's inputs ``left``, ``right`` are Bx3xHpxWp float32 RGB in [0, 1] with (Hp, Wp) =
-    (height, width) rounded up to the model's ``size_divisor`` and a dynamic batch B; output
-    ``disparity`` Bx1xHpxWp. The backbone name, build config and sizes are stored as metadata.
-    """
-    import onnx
-
-    from .fileio import atomic_write
-
-    model, meta = _as_model(checkpoint_or_model)
-    if height <= 0 or width <= 0:
-        raise ValueError(f"export size must be positive, got {height}x{width}")
-    hp, wp = model.padded_size(int(height), int(width))
-    was_training = model.training
-    model = model.eval().cpu()
-    dummy = (torch.rand(1, 3, hp, wp), torch.rand(1, 3, hp, wp))
-    path = Path(path)
-    with tempfile.TemporaryDirectory() as tmp:
-        raw = Path(tmp) / "model.onnx"
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # tracer warnings about shape checks turned into constants
-            torch.onnx.export(model, dummy, str(raw), input_names=["left", "right"], output_names=["disparity"],
-                              dynamic_axes={"left": {0: "batch"}, "right": {0: "batch"}, "disparity": {0: "batch"}},
-                              opset_version=opset, dynamo=False, do_constant_folding=True)
-        proto = onnx.load(str(raw))
-        info = {"backbone": model.name, "config": json.dumps(model.config), "max_disp": str(model.max_disp),
-                "size_divisor": str(model.size_divisor), "height": str(hp), "width": str(wp),
-                "input": "RGB float32 in [0, 1], Bx3xHxW", "provenance": json.dumps(meta.get("provenance", {}),
-                                                                                    default=str)}
-        for k, v in info.items():
-            entry = proto.metadata_props.add()
-            entry.key, entry.value = k, v
-        with atomic_write(path) as f:
-            f.write(proto.SerializeToString())
-    model.train(was_training)
-    return path
 
 
 class _OnnxRunner:
@@ -296,7 +243,7 @@ class StereoEngine:
             self.meta = {"path": str(checkpoint), "backbone": md["backbone"],
                          "provenance": json.loads(md.get("provenance", "{}") or "{}")}
         else:
-            model, self.meta = _as_model(checkpoint)
+            model, self.meta = model_and_meta(checkpoint)
             self.model = model.to(self.device).eval()
             self._info = {"name": model.name, "max_disp": model.max_disp, "size_divisor": model.size_divisor,
                           "params": model.num_parameters()}

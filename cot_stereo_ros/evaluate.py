@@ -4,7 +4,7 @@
         [--json OUT] [--panels DIR] [--max-pairs N] [--layout L] [--device cpu] [--num-disp 128]
         [--scale 1.0]
 
-The folder is any layout ``data.readers`` knows (KITTI 2012/2015, Middlebury, Scene Flow, our
+The folder is any layout ``datasets.readers`` knows (KITTI 2012/2015, Middlebury, Scene Flow, our
 synthetic folders). The network is the shipped default checkpoint unless ``--checkpoint`` is given,
 run through ``engine.StereoEngine`` (at ``--scale`` of the input resolution: the node's speed knob); the
 baselines come from ``baselines``. All methods are scored
@@ -27,7 +27,7 @@ import numpy as np
 from cot_stereo_ros.baselines import BASELINES
 from cot_stereo_ros.choices import PRECISIONS
 from cot_stereo_ros.cli_common import run_cli
-from cot_stereo_ros.data.readers import StereoPair, open_folder
+from cot_stereo_ros.datasets.readers import StereoPair, open_folder
 from cot_stereo_ros.fileio import atomic_write
 from cot_stereo_ros.metrics import combine, disparity_metrics, kitti_fill, occlusion_metrics
 from cot_stereo_ros.outputs import colorize_disparity

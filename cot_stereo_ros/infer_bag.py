@@ -83,7 +83,7 @@ def _namespace(left_topic: str) -> str:
 
 
 def _header(stamp_ns: int, frame_id: str) -> dict[str, Any]:
-    from cot_stereo_ros.data.bagwrite import header
+    from cot_stereo_ros.bags.writer import header
 
     return header(stamp_ns, frame_id)
 
@@ -91,8 +91,8 @@ def _header(stamp_ns: int, frame_id: str) -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     t0 = time.monotonic()
-    from cot_stereo_ros.data.bags import BagError, BagSource, ExtractOptions, no_pairs_message, resolve_bag_paths
-    from cot_stereo_ros.data.bagwrite import DISPARITY, IMAGE, BagWriter
+    from cot_stereo_ros.bags.reader import BagError, BagSource, ExtractOptions, no_pairs_message, resolve_bag_paths
+    from cot_stereo_ros.bags.writer import DISPARITY, IMAGE, BagWriter
     from cot_stereo_ros.codec import encode_image
     from cot_stereo_ros.outputs import OutputOptions, compute_outputs
 

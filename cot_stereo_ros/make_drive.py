@@ -1,7 +1,7 @@
 """``python -m cot_stereo_ros.make_drive OUT``: write a synthetic stereo drive as a bag.
 
 For trying the bag tools without a recording: ``make_drive drive.bag --frames 40`` then
-``train_from_bag drive.bag``. Frames come from ``data.synthetic.render_drive`` (procedural streets,
+``train_from_bag drive.bag``. Frames come from ``synthetic.scenes.render_drive`` (procedural streets,
 ``--domain shifted`` for another day and other cameras).
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ import sys
 import time
 from typing import Sequence
 
-from cot_stereo_ros.data.bagwrite import FORMATS
+from cot_stereo_ros.bags.writer import FORMATS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,7 +41,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     fmt = args.format or ("ros1" if args.out.endswith(".bag") else "mcap")
     try:
-        from cot_stereo_ros.data.bagwrite import drive_frames, write_drive
+        from cot_stereo_ros.bags.writer import drive_frames, write_drive
 
         if args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")

@@ -27,6 +27,16 @@ class MetricsError(ValueError):
     """Inputs that cannot be scored (shape mismatch, wrong dimensionality)."""
 
 
+def truth_valid(disp: np.ndarray) -> np.ndarray:
+    """Pixels of a synthetic disparity map that carry ground truth: every surface, not the sky.
+
+    The sky is at infinity (disparity 0). Like KITTI's LiDAR truth, which has no return there, it
+    is neither supervised nor scored: no matcher can recover 0 from a textureless sky, and a
+    cost-volume network would otherwise spend its capacity on a prior for it.
+    """
+    return np.asarray(disp) > 0
+
+
 def _array(x: Any, name: str, dtype=np.float32) -> np.ndarray:
     if x is None:
         return None

@@ -29,7 +29,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cot_stereo_ros.baselines import sgbm_matcher
-from cot_stereo_ros.data.datasets import image_array
+from cot_stereo_ros.datasets.torch_datasets import image_array
 
 
 class ProxyError(ValueError):

@@ -1,7 +1,7 @@
 """INT8 inference on the CPU: ONNX Runtime static quantisation of the exported network.
 
 ``python -m cot_stereo_ros.quantize --size H W [--checkpoint PT] [--calibration FOLDER ...] --out
-model_int8.onnx`` exports the checkpoint for one input size (:func:`cot_stereo_ros.engine.export_onnx`)
+model_int8.onnx`` exports the checkpoint for one input size (:func:`cot_stereo_ros.onnx_export.export_onnx`)
 and quantises it: QDQ format, int8 weights per output channel, uint8 activations calibrated
 (min/max) on a few hundred pairs: rectified pairs of ``--calibration`` folders (images only) and
 synthetic scenes rendered at that size. Only the **convolutions** are quantised; everything
@@ -46,7 +46,7 @@ def has_vnni(flags: Iterable[str] | None = None) -> bool:
 
 def synthetic_pairs(height: int, width: int, n: int = CALIBRATION_SYNTHETIC, seed: int = 900_000) -> Iterator[tuple]:
     """``n`` street and objects scenes rendered at ``height`` x ``width`` (deterministic)."""
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     for i in range(n):
         cfg = {"rig": {"width": int(width), "height": int(height)}}
@@ -60,7 +60,7 @@ def folder_pairs(folders: Sequence[str | Path], height: int, width: int, limit: 
     """The images of folders of rectified pairs, resized to ``height`` x ``width`` (never their truth)."""
     import cv2
 
-    from cot_stereo_ros.data.folder_pairs import FolderPairs
+    from cot_stereo_ros.datasets.folder_pairs import FolderPairs
 
     pairs = FolderPairs([Path(f) for f in folders])
     for i in range(len(pairs) if limit is None else min(limit, len(pairs))):
@@ -106,7 +106,7 @@ def quantize_model(checkpoint: Any, out: str | Path, height: int, width: int, pa
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from cot_stereo_ros.engine import export_onnx
+    from cot_stereo_ros.onnx_export import export_onnx
     from cot_stereo_ros.fileio import atomic_write
 
     import itertools

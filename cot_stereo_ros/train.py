@@ -24,14 +24,14 @@ def build_datasets(ds_cfg: dict, proxy_cfg: dict | None = None):
 
     source = str(ds_cfg["source"])
     if source == "synthetic":
-        from .data.datasets import SyntheticStereoDataset
+        from .datasets.torch_datasets import SyntheticStereoDataset
 
         kw = dict(cfg=ds_cfg.get("synthetic") or {}, domain=ds_cfg.get("domain"))
         parts = [SyntheticStereoDataset(int(ds_cfg["pairs"]), seed=int(ds_cfg["seed"]), **kw)]
         val = SyntheticStereoDataset(int(ds_cfg["val_pairs"]), seed=int(
             ds_cfg["seed"]) + 1, **kw) if ds_cfg["val_pairs"] else None
     else:
-        from .data.datasets import FolderStereoDataset
+        from .datasets.torch_datasets import FolderStereoDataset
 
         folders = [str(f) for f in ds_cfg["source"]] if isinstance(ds_cfg["source"], (list, tuple)) else [source]
         for folder in folders:
@@ -53,7 +53,7 @@ def proxy_parts(ds_cfg: dict, proxy_cfg: dict | None) -> list:
     sources = ds_cfg.get("proxy_sources") or []
     if not sources:
         return []
-    from .data.datasets import FolderImageDataset
+    from .datasets.torch_datasets import FolderImageDataset
     from .proxy import ProxyLabelDataset
 
     for folder in sources:

@@ -165,7 +165,7 @@ def load_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def extract_options(cfg: dict[str, Any]):
-    from cot_stereo_ros.data.bags import ExtractOptions
+    from cot_stereo_ros.bags.reader import ExtractOptions
 
     t, s, sel = cfg["topics"], cfg["sync"], cfg["select"]
     return ExtractOptions(
@@ -335,7 +335,7 @@ def _fmt_time(s: float) -> str:
 def pair_folders(inputs: Sequence[str]) -> list[Path] | None:
     """The inputs as folders of rectified pairs, or None when they are bags (checked by the bag reader).
     A mix, or a folder that is neither, is an AdaptError."""
-    from cot_stereo_ros.data.folder_pairs import has_bag_files, is_pair_folder
+    from cot_stereo_ros.datasets.folder_pairs import has_bag_files, is_pair_folder
 
     paths = [Path(p).expanduser() for p in inputs]
     kinds = [is_pair_folder(p) for p in paths]
@@ -401,9 +401,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     t_start = time.monotonic()
     from cot_stereo_ros.adaptation.check import verdict as check_verdict
-    from cot_stereo_ros.data.bag_dataset import BagPairDataset, split_indices
-    from cot_stereo_ros.data.bags import resolve_bag_paths
-    from cot_stereo_ros.data.cache import build_cache
+    from cot_stereo_ros.bags.dataset import BagPairDataset, split_indices
+    from cot_stereo_ros.bags.reader import resolve_bag_paths
+    from cot_stereo_ros.bags.cache import build_cache
     from cot_stereo_ros.fileio import atomic_write, remove_stale_temporaries
 
     cfg = load_settings(args)
@@ -422,7 +422,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     say(f"init: {init if init else 'scratch (random weights)'}")
     t0 = time.monotonic()
     if folders:
-        from cot_stereo_ros.data.folder_pairs import FolderPairs
+        from cot_stereo_ros.datasets.folder_pairs import FolderPairs
 
         cache, reused = FolderPairs(folders), False
     else:

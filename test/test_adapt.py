@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from cot_stereo_ros import train_from_bag
-from cot_stereo_ros.data.readers import open_folder, write_image
+from cot_stereo_ros.datasets.readers import open_folder, write_image
 from cot_stereo_ros.proxy import ProxyConfig, ProxyError, ProxyLabelDataset, proxy_labels
 
 FAST = ["--steps", "2", "--batch-size", "2", "--crop", "32", "64", "--no-progress", "--device", "cpu",
@@ -20,7 +20,7 @@ FAST = ["--steps", "2", "--batch-size", "2", "--crop", "32", "64", "--no-progres
 
 @pytest.fixture(scope="module")
 def street():
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     return render_pair(11, {"render_scale": 0.5})
 
@@ -73,7 +73,7 @@ def test_proxy_loss_has_no_gradient_on_rejected_pixels():
 
 
 def test_proxy_dataset_adds_labels_once(street):
-    from cot_stereo_ros.data.datasets import sample_dict
+    from cot_stereo_ros.datasets.torch_datasets import sample_dict
 
     class One(torch.utils.data.Dataset):
         calls = 0
@@ -94,7 +94,7 @@ def test_proxy_dataset_adds_labels_once(street):
 @pytest.fixture(scope="module")
 def pair_folder(tmp_path_factory):
     """Six small rectified pairs as left/ + right/ PNGs (a user's folder, no ground truth)."""
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     root = tmp_path_factory.mktemp("pairs") / "rig"
     for i in range(6):
@@ -219,7 +219,7 @@ def test_garbage_bag_folder_gives_one_short_printable_line(tmp_path, capsys):
 
 
 def test_a_folder_of_pairs_of_different_sizes_trains_with_a_fitting_crop(tmp_path, capsys):
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     root = tmp_path / "mixed"
     for i, scale in enumerate((0.12, 0.12, 0.1, 0.12)):

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from cot_stereo_ros.codec import encode_image
-from cot_stereo_ros.data import cache as cache_mod
-from cot_stereo_ros.data.bag_dataset import BagPairDataset, split_indices
-from cot_stereo_ros.data.bags import BagError, BagSource, ExtractOptions, discover_topics, extract_pairs
-from cot_stereo_ros.data.bagwrite import IMAGE, BagWriter, header, write_drive
-from cot_stereo_ros.data.cache import MARKER, CacheError, PairCache, build_cache
+from cot_stereo_ros.bags import cache as cache_mod
+from cot_stereo_ros.bags.dataset import BagPairDataset, split_indices
+from cot_stereo_ros.bags.reader import BagError, BagSource, ExtractOptions, discover_topics, extract_pairs
+from cot_stereo_ros.bags.writer import IMAGE, BagWriter, header, write_drive
+from cot_stereo_ros.bags.cache import MARKER, CacheError, PairCache, build_cache
 from cot_stereo_ros.geometry import StereoRig
 
 W, H = 64, 48

@@ -227,7 +227,7 @@ def test_bf16_keeps_the_shipped_networks_disparity():
     """bf16 convolutions, float32 disparity arithmetic: the shipped network's output moves by a
     fraction of a pixel (convolving everything in bf16, soft-argmin included, moved it 0.56 px on
     average at 1242x375) and its error against the truth does not grow."""
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
     from cot_stereo_ros.metrics import disparity_metrics
 
     e32 = StereoEngine(None, occlusion="none")

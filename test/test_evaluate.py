@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cot_stereo_ros.baselines import BaselineError, bm_disparity, sgbm_disparity
-from cot_stereo_ros.data.readers import save_synthetic_folder
-from cot_stereo_ros.data.synthetic import render_pair
+from cot_stereo_ros.datasets.readers import save_synthetic_folder
+from cot_stereo_ros.synthetic.scenes import render_pair
 from cot_stereo_ros.evaluate import evaluate, format_table, main
 from cot_stereo_ros.metrics import disparity_metrics
 

@@ -518,7 +518,7 @@ def trained(tmp_path_factory):
     """
     torch = pytest.importorskip("torch")
     pytest.importorskip("cot_stereo_ros.engine")
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
     from cot_stereo_ros.models import build_model, save_checkpoint
 
     sample = render_pair(3, SCENE)

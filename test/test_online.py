@@ -22,7 +22,7 @@ def hazy(img: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def hazy_scenes():
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     scenes = [render_pair(seed, {"render_scale": 0.4}) for seed in range(7000, 7008)]
     for s in scenes:
@@ -239,7 +239,13 @@ def test_node_adapts_online_and_saves_what_it_serves(ros_context, hazy_scenes, t
         before, _ = _pass_d1(h, hazy_scenes, 1 * SEC)
         learner = h.node.learner
         assert learner is not None and learner.enabled
-        wait_for(lambda: learner.version >= 4 or learner.paused_reason, 240, "four hand-overs")
+        deadline, k = time.monotonic() + 240, 0
+        while not (learner.version >= 4 or learner.paused_reason):  # the camera keeps streaming the scenes
+            assert time.monotonic() < deadline, f"no four hand-overs: {learner.status()}"
+            s = hazy_scenes[k % len(hazy_scenes)]
+            h.publish(50 * SEC + k * SEC // 10, s.left, s.right, rig=s.rig, info=False)
+            k += 1
+            time.sleep(0.2)
         assert not learner.paused_reason, learner.paused_reason
         after, _ = _pass_d1(h, hazy_scenes, 100 * SEC)
         assert after < before - 1.0, (before, after)

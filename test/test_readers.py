@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from cot_stereo_ros.data.datasets import FolderStereoDataset
-from cot_stereo_ros.data.readers import (
+from cot_stereo_ros.datasets.torch_datasets import FolderStereoDataset
+from cot_stereo_ros.datasets.readers import (
     DatasetError,
     detect_layout,
     open_folder,
@@ -18,7 +18,7 @@ from cot_stereo_ros.data.readers import (
     write_kitti_disparity,
     write_pfm,
 )
-from cot_stereo_ros.data.synthetic import render_pair
+from cot_stereo_ros.synthetic.scenes import render_pair
 
 H, W = 12, 20
 

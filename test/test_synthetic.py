@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from cot_stereo_ros.config import ConfigError
-from cot_stereo_ros.data.datasets import SyntheticStereoDataset
-from cot_stereo_ros.data.synthetic import (
+from cot_stereo_ros.datasets.torch_datasets import SyntheticStereoDataset
+from cot_stereo_ros.synthetic.scenes import (
     StereoSample,
     Surface,
     render_drive,
@@ -159,7 +159,7 @@ def _brute_force(surfaces, rig: StereoRig):
 
 @pytest.mark.parametrize("span_min_area", [0, 10**9])  # coverage by row spans, and per pixel
 def test_occlusion_mask_is_exactly_the_unmatched_pixels_brute_force(monkeypatch, span_min_area):
-    import cot_stereo_ros.data.render as render
+    import cot_stereo_ros.synthetic.render as render
 
     monkeypatch.setattr(render, "SPAN_MIN_AREA", span_min_area)
     rig = StereoRig.synthetic(f=40.0, baseline=0.5, width=64, height=28)
@@ -234,8 +234,8 @@ def test_synthetic_dataset_contract_and_crop():
 
 
 def test_folder_cli(tmp_path, capsys):
-    from cot_stereo_ros.data.readers import open_folder
-    from cot_stereo_ros.data.synthetic import main
+    from cot_stereo_ros.datasets.readers import open_folder
+    from cot_stereo_ros.synthetic.scenes import main
 
     assert main([str(tmp_path / "d"), "--pairs", "2", "--scale", "0.1", "--drive"]) == 0
     r = open_folder(tmp_path / "d")
@@ -250,7 +250,7 @@ def test_folder_cli(tmp_path, capsys):
 def test_float32_inwards_bounds_compare_like_the_float64_ones():
     """The z-buffer compares float32 pixel coordinates against row-span bounds rounded to float32;
     rounded inwards, no comparison may change (bounds just off float32 values, huge, infinite)."""
-    from cot_stereo_ros.data.render import float32_inwards
+    from cot_stereo_ros.synthetic.render import float32_inwards
 
     rng = np.random.default_rng(0)
     base = rng.uniform(-50, 1300, 2000).astype(np.float32).astype(np.float64)

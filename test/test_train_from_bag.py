@@ -11,7 +11,7 @@ import pytest
 
 from cot_stereo_ros import infer_bag, make_drive, train_from_bag
 from cot_stereo_ros.codec import encode_image
-from cot_stereo_ros.data.bagwrite import IMAGE, BagWriter, header, write_drive
+from cot_stereo_ros.bags.writer import IMAGE, BagWriter, header, write_drive
 from cot_stereo_ros.geometry import StereoRig
 
 TINY = ["--frames", "8", "--scale", "0.12", "--seed", "1"]
@@ -52,7 +52,7 @@ def assert_one_line_error(rc, err, match):
 
 @pytest.mark.slow
 def test_end_to_end_writes_checkpoint_the_engine_loads(trained, tiny_bag):
-    from cot_stereo_ros.data.bags import extract_pairs
+    from cot_stereo_ros.bags.reader import extract_pairs
     from cot_stereo_ros.engine import StereoEngine
 
     for name in ("adapted.pt", "report.md", "report.json", "loss_curve.png", "before_after.png"):
@@ -155,7 +155,7 @@ def test_help_documents_every_option(capsys):
 
 
 def test_make_drive_formats(tmp_path, capsys):
-    from cot_stereo_ros.data.bags import extract_pairs
+    from cot_stereo_ros.bags.reader import extract_pairs
 
     for fmt, extra in (("sqlite3", ["--compressed"]), ("mcap", ["--jitter-ms", "3"])):
         out = tmp_path / fmt
@@ -243,7 +243,7 @@ def test_bad_options(bad_bags, capsys, tmp_path):
 
 
 def test_out_of_disk_while_caching(bad_bags, capsys, tmp_path, monkeypatch):
-    from cot_stereo_ros.data import cache as cache_mod
+    from cot_stereo_ros.bags import cache as cache_mod
 
     def full(path, mode="wb"):
         raise OSError(errno.ENOSPC, "No space left on device")

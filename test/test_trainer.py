@@ -203,8 +203,8 @@ def test_two_gloo_processes_under_torchrun_end_with_identical_weights(tmp_path):
 
 
 def test_dataset_source_may_list_several_folders(tmp_path):
-    from cot_stereo_ros.data.readers import save_synthetic_folder
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.datasets.readers import save_synthetic_folder
+    from cot_stereo_ros.synthetic.scenes import render_pair
     from cot_stereo_ros.train import build_datasets
 
     cfg = {"render_scale": 0.1}
@@ -221,8 +221,8 @@ def test_dataset_source_may_list_several_folders(tmp_path):
 def test_proxy_sources_join_the_mix_with_sgbm_targets_not_their_truth(tmp_path):
     """Real pairs without labels (dataset.proxy_sources) enter supervised training with confident SGBM
     matches as targets; a folder's own ground truth is never read."""
-    from cot_stereo_ros.data.readers import save_synthetic_folder
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.datasets.readers import save_synthetic_folder
+    from cot_stereo_ros.synthetic.scenes import render_pair
     from cot_stereo_ros.proxy import proxy_labels
     from cot_stereo_ros.train import build_datasets
 
@@ -242,9 +242,9 @@ def test_proxy_sources_join_the_mix_with_sgbm_targets_not_their_truth(tmp_path):
 def test_provenance_names_the_training_folders(tmp_path):
     from torch.utils.data import ConcatDataset, Subset
 
-    from cot_stereo_ros.data.datasets import FolderStereoDataset, SyntheticStereoDataset
-    from cot_stereo_ros.data.readers import save_synthetic_folder
-    from cot_stereo_ros.data.synthetic import render_pair
+    from cot_stereo_ros.datasets.torch_datasets import FolderStereoDataset, SyntheticStereoDataset
+    from cot_stereo_ros.datasets.readers import save_synthetic_folder
+    from cot_stereo_ros.synthetic.scenes import render_pair
 
     a = save_synthetic_folder([render_pair(s, {"render_scale": 0.1}) for s in (1, 2)], tmp_path / "a")
     ds = ConcatDataset([FolderStereoDataset(a), Subset(SyntheticStereoDataset(3, seed=7), [0, 1])])

@@ -10,7 +10,7 @@ scenery, so the newest frames alone are a poor training set. ``PairReservoir`` k
   network is checked before it replaces the one in use (a first in, first out set of its own).
 
 A pair closer than ``min_change`` grey levels (mean difference of small grey thumbnails,
-:func:`cot_stereo_ros.data.selection.thumbnail`) to the last admitted one is not admitted.
+:func:`cot_stereo_ros.bags.selection.thumbnail`) to the last admitted one is not admitted.
 Each entry may carry extras computed once on admission (the proxy labels).
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from cot_stereo_ros.data.selection import thumbnail
+from cot_stereo_ros.bags.selection import thumbnail
 
 
 class ReservoirError(ValueError):

@@ -22,7 +22,7 @@ import numpy as np
 
 from cot_stereo_ros.baselines import sgbm_disparity
 from cot_stereo_ros.codec import decode_image
-from cot_stereo_ros.data.synthetic import render_drive
+from cot_stereo_ros.synthetic.scenes import render_drive
 from cot_stereo_ros.evaluate import format_table, label_image
 from cot_stereo_ros.fileio import atomic_write
 from cot_stereo_ros.metrics import combine, disparity_metrics, occlusion_metrics

@@ -27,7 +27,7 @@ import cv2
 import torch
 import torch.nn.functional as F
 
-from cot_stereo_ros.data.datasets import image_array
+from cot_stereo_ros.datasets.torch_datasets import image_array
 
 from .augment import _blur
 

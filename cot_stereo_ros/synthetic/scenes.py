@@ -2,7 +2,7 @@
 
 A street world (road with markings and car shadows, curbs, sidewalks, verges, buildings, cars,
 poles with signs, trees, fences, wires, clutter, floating panels, far hills, sky) built of planar
-surfaces and rendered by ``data.render``: disparity of both views and the occlusion mask are
+surfaces and rendered by ``synthetic.render``: disparity of both views and the occlusion mask are
 exact; the two cameras differ in exposure, gain, vignetting, blur, gamma and noise. Everything is
 deterministic by seed; every setting is in ``config/synthetic.yaml``.
 
@@ -24,8 +24,9 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 
 from cot_stereo_ros.config import ConfigError, load_config, merge
-from cot_stereo_ros.data.render import CameraResponse, Surface, World, expose, render_surfaces, render_views, rotation_cw
-from cot_stereo_ros.data.textures import TextureBank, texture_bank
+from cot_stereo_ros.metrics import truth_valid
+from cot_stereo_ros.synthetic.render import CameraResponse, Surface, World, expose, render_surfaces, render_views, rotation_cw
+from cot_stereo_ros.synthetic.textures import TextureBank, texture_bank
 from cot_stereo_ros.geometry import StereoRig
 
 __all__ = ["StereoSample", "Surface", "World", "render_pair", "render_drive", "render_surfaces",
@@ -62,16 +63,6 @@ class StereoSample:
     def valid(self) -> np.ndarray:
         """Where ground truth exists: :func:`truth_valid` of ``disp_left``."""
         return truth_valid(self.disp_left)
-
-
-def truth_valid(disp: np.ndarray) -> np.ndarray:
-    """Pixels of a synthetic disparity map that carry ground truth: every surface, not the sky.
-
-    The sky is at infinity (disparity 0). Like KITTI's LiDAR truth, which has no return there, it
-    is neither supervised nor scored: no matcher can recover 0 from a textureless sky, and a
-    cost-volume network would otherwise spend its capacity on a prior for it.
-    """
-    return np.asarray(disp) > 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -577,14 +568,14 @@ def render_drive(n_frames: int, seed: int, cfg: Mapping[str, Any] | None = None,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cot_stereo_ros.data.synthetic OUT_DIR [--pairs N] [--seed S] [--scale F]
+    """``python -m cot_stereo_ros.synthetic.scenes OUT_DIR [--pairs N] [--seed S] [--scale F]
     [--domain D] [--drive] [--family street|objects]``: write scenes (or one drive) as a synthetic dataset folder."""
     import argparse
     from pathlib import Path
 
-    from cot_stereo_ros.data.readers import save_synthetic_folder
+    from cot_stereo_ros.datasets.readers import save_synthetic_folder
 
-    p = argparse.ArgumentParser(prog="python -m cot_stereo_ros.data.synthetic",
+    p = argparse.ArgumentParser(prog="python -m cot_stereo_ros.synthetic.scenes",
                                 description="Write procedural stereo scenes with exact ground truth to a folder.")
     p.add_argument("out", help="output folder (must not exist or be empty)")
     p.add_argument("--pairs", type=int, default=10, help="number of pairs (default 10)")

@@ -235,7 +235,7 @@ class FolderReader:
                 valid = np.isfinite(disp) & (disp >= 0)
                 disp = np.where(valid, disp, 0.0).astype(np.float32)
                 if self.layout == "synthetic":
-                    from cot_stereo_ros.data.synthetic import truth_valid
+                    from cot_stereo_ros.metrics import truth_valid
 
                     valid &= truth_valid(disp)
             elif e.kind == "png":
@@ -442,7 +442,7 @@ def open_folder(root: str | Path, layout: str | None = None) -> FolderReader:
 
 
 def save_synthetic_folder(samples: Iterable[Any], root: str | Path) -> Path:
-    """Write synthetic samples (``data.synthetic.StereoSample``) in our folder layout; returns root.
+    """Write synthetic samples (``synthetic.scenes.StereoSample``) in our folder layout; returns root.
 
     Files: ``left/NNNNNN.png``, ``right/NNNNNN.png``, ``disp_left/NNNNNN.pfm``,
     ``disp_right/NNNNNN.pfm``, ``occ_left/NNNNNN.png`` (255 = occluded) and ``synthetic.json``

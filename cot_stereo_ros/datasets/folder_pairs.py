@@ -3,7 +3,7 @@
 ``FolderPairs`` has the interface of the bag pair cache (``len``, ``load(i) -> (left, right)``,
 ``info``, ``path``), so the adaptation workflow takes either. Only images are read: a folder's
 ground truth, if it has any, is never loaded (adaptation is unsupervised; scoring is
-``evaluate``'s job). Layouts: every one ``data.readers`` knows, including plain ``left/`` +
+``evaluate``'s job). Layouts: every one ``datasets.readers`` knows, including plain ``left/`` +
 ``right/`` image folders.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cot_stereo_ros.data.readers import DatasetError, FolderReader, detect_layout, open_folder
+from cot_stereo_ros.datasets.readers import DatasetError, FolderReader, detect_layout, open_folder
 
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 

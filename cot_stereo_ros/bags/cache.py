@@ -24,7 +24,7 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
-from cot_stereo_ros.data.bags import BagError, BagSource, ExtractOptions, ExtractReport, no_pairs_message, resolve_bag_paths
+from cot_stereo_ros.bags.reader import BagError, BagSource, ExtractOptions, ExtractReport, no_pairs_message, resolve_bag_paths
 from cot_stereo_ros.fileio import atomic_write
 from cot_stereo_ros.geometry import CameraModel, StereoRig
 

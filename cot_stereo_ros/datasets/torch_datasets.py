@@ -58,12 +58,12 @@ class SyntheticStereoDataset(Dataset):
     half resolution: the rig scales, disparities with it). ``size=(h, w)``: a random crop (the
     same window on both views, so epipolar lines stay put; deterministic per item), or None for
     the full image. ``domain``: the synthetic domain preset (``default``/``shifted``).
-    Samples carry ``disp``, ``valid`` (``synthetic.truth_valid``: every surface, not the sky) and ``occ``.
+    Samples carry ``disp``, ``valid`` (``metrics.truth_valid``: every surface, not the sky) and ``occ``.
     """
 
     def __init__(self, n: int, seed: int = 0, cfg: Mapping[str, Any] | None = None,
                  size: tuple[int, int] | None = None, domain: str | None = None) -> None:
-        from cot_stereo_ros.data.synthetic import make_rig, synthetic_config
+        from cot_stereo_ros.synthetic.scenes import make_rig, synthetic_config
 
         if n < 0:
             raise ValueError(f"dataset size must be >= 0, got {n}")
@@ -86,7 +86,7 @@ class SyntheticStereoDataset(Dataset):
         return self.seed * 1_000_003 + int(i)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        from cot_stereo_ros.data.synthetic import render_pair
+        from cot_stereo_ros.synthetic.scenes import render_pair
 
         if not -self.n <= i < self.n:
             raise IndexError(f"index {i} out of range for {self.n} scenes")
@@ -99,10 +99,10 @@ class SyntheticStereoDataset(Dataset):
 
 class FolderStereoDataset(Dataset):
     """Pairs of a dataset folder on disk (KITTI 2012/2015, Middlebury, Scene Flow, our synthetic
-    folders: see ``data.readers``), with ground truth where the folder has it."""
+    folders: see ``datasets.readers``), with ground truth where the folder has it."""
 
     def __init__(self, root: str | Path, layout: str | None = None) -> None:
-        from cot_stereo_ros.data.readers import open_folder
+        from cot_stereo_ros.datasets.readers import open_folder
 
         self.reader = open_folder(root, layout)
 

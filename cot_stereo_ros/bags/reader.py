@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 
 from cot_stereo_ros.codec import CodecError, decode_any
-from cot_stereo_ros.data.pairing import Pairer, PairingReport, SyncConfigError
-from cot_stereo_ros.data.selection import FrameSelector, SelectionReport
+from cot_stereo_ros.bags.pairing import Pairer, PairingReport, SyncConfigError
+from cot_stereo_ros.bags.selection import FrameSelector, SelectionReport
 from cot_stereo_ros.geometry import GeometryError, StereoRig
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -326,7 +326,7 @@ class ExtractOptions:
         if self.start_s is not None and self.start_s < 0:
             raise BagError(f"start time must be >= 0 s, got {self.start_s}")
         try:
-            from cot_stereo_ros.data.pairing import validate_sync_params
+            from cot_stereo_ros.bags.pairing import validate_sync_params
 
             validate_sync_params(self.sync, self.tolerance_s, self.queue_size)
         except SyncConfigError as exc:
@@ -337,7 +337,9 @@ class ExtractOptions:
 
 
 @dataclasses.dataclass
-class StereoPair:
+class BagPair:
+    """One synchronised, rectified pair read from a bag (the dataset readers' pairs are ``BagPair``)."""
+
     index: int
     stamp_ns: int
     left: np.ndarray  # HxWx3 uint8 RGB, rectified
@@ -503,7 +505,7 @@ class BagSource:
         return rig
 
     # -- the stream -------------------------------------------------------------------------------
-    def pairs(self, tap: Callable[[Any, int, bytes], None] | None = None) -> Iterator[StereoPair]:
+    def pairs(self, tap: Callable[[Any, int, bytes], None] | None = None) -> Iterator[BagPair]:
         """Decoded, rectified, selected pairs in stamp order.
 
         ``tap(connection, bag_time_ns, raw)`` sees every message of the chosen topics as read
@@ -585,7 +587,7 @@ class BagSource:
                         right = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
                     rep.image_size = (left.shape[1], left.shape[0])
                     rep.rig = rig
-                    yield StereoPair(index, tl, left, right, str(getattr(ml.header, "frame_id", "")))
+                    yield BagPair(index, tl, left, right, str(getattr(ml.header, "frame_id", "")))
                     index += 1
         finally:
             if bar is not None:
@@ -618,7 +620,7 @@ class BagSource:
 
 
 def extract_pairs(paths: Sequence[str | Path], opts: ExtractOptions | None = None, log: Log = _stderr,
-                  progress: bool = False) -> tuple[list[StereoPair], ExtractReport]:
+                  progress: bool = False) -> tuple[list[BagPair], ExtractReport]:
     """All selected pairs in memory (small bags, tests); large drives go through the cache."""
     with BagSource(paths, opts, log, progress) as src:
         pairs = list(src.pairs())

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from cot_stereo_ros.data.cache import PairCache
+from cot_stereo_ros.bags.cache import PairCache
 
 
 def to_tensor(img: np.ndarray) -> torch.Tensor:

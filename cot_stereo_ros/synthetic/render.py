@@ -29,7 +29,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from cot_stereo_ros.data.textures import TextureAtlas, TextureBank, texture_atlas, texture_bank
+from cot_stereo_ros.synthetic.textures import TextureAtlas, TextureBank, texture_atlas, texture_bank
 from cot_stereo_ros.geometry import StereoRig
 
 NEAR = 0.05  # metres: surfaces nearer than this to a camera are not drawn

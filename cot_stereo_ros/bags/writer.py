@@ -296,8 +296,8 @@ def write_drive(
 
 def drive_frames(n_frames: int, seed: int = 0,
                  cfg: Mapping[str, Any] | None = None) -> Iterator[tuple[np.ndarray, np.ndarray, StereoRig]]:
-    """(left, right, rig) of a synthetic drive from ``data.synthetic.render_drive``."""
-    from cot_stereo_ros.data.synthetic import render_drive
+    """(left, right, rig) of a synthetic drive from ``synthetic.scenes.render_drive``."""
+    from cot_stereo_ros.synthetic.scenes import render_drive
 
     for sample in render_drive(n_frames, seed, dict(cfg or {})):
         yield sample.left, sample.right, sample.rig
