@@ -381,15 +381,36 @@ def test_a_looping_drive_keeps_its_calibration(harness):
 def test_latest_wins_under_a_slow_model(harness):
     engine = FakeEngine(delay=0.15)
     h = harness(engine, listen=("disparity",))
-    sent = {"n": 0}
-    backlog: list[int] = []
-    # When the model starts a frame, how many newer frames had been sent already? A FIFO would
-    # fall further behind with every frame; latest-wins keeps it to what is in flight.
-    engine.on_start = lambda left: backlog.append(sent["n"] - 1 - (int(left[0, 0, 0]) - 100))
+    slot = h.node._slot
+    put_number: dict[int, int] = {}  # marker -> the slot's put count when its pair became complete
+    put = slot.put
+
+    def counting_put(item):
+        with slot._cond:  # the slot's lock is reentrant
+            replaced = put(item)
+            put_number[int(item.matched["left"].data[0])] = slot.put_count
+        return replaced
+
+    slot.put = counting_put
+    get = slot.get
+    behind: list[int] = []
+
+    def counting_get(timeout=None):
+        with slot._cond:  # taken and counted at one instant
+            item = get(timeout=0) if slot.pending else None
+            if item is not None:
+                behind.append(slot.put_count - put_number[int(item.matched["left"].data[0])])
+        if item is None:
+            time.sleep(min(timeout or 0.01, 0.01))
+        return item
+
+    # When the worker takes a pair, how many newer complete pairs had the node taken in? A FIFO
+    # would fall further behind with every frame; latest-wins always takes the newest (the node's
+    # own counters, no clock).
+    slot.get = counting_get
     n = 30
     for i in range(n):
         h.publish((100 + i) * SEC // 30, *textured_pair(marker=100 + i))  # markers 13, 14 mean failures
-        sent["n"] = i + 1
         time.sleep(1 / 30)
     wait_for(lambda: engine.calls and engine.calls[-1]["marker"] == 100 + n - 1 and h.count() == len(engine.calls),
              15, "the last frame of the burst")
@@ -398,7 +419,7 @@ def test_latest_wins_under_a_slow_model(harness):
     assert len(engine.calls) < n  # older pending pairs were dropped...
     stats = h.node.statistics()
     assert stats["dropped_busy"] > 0 and stats["dropped_busy"] + len(engine.calls) == stats["pairs"]  # ...and counted
-    assert max(backlog) <= 6, backlog
+    assert behind and max(behind) == 0, behind
 
 
 # --- robustness ----------------------------------------------------------------------------------

@@ -223,8 +223,6 @@ def _pass_d1(h, scenes, stamp0: int) -> tuple[float, list[np.ndarray]]:
 
 @pytest.mark.slow
 def test_node_adapts_online_and_saves_what_it_serves(ros_context, hazy_scenes, tmp_path):
-    from test_node import wait_for
-
     from cot_stereo_ros.engine import StereoEngine
 
     cfg = tmp_path / "online.yaml"
@@ -265,6 +263,7 @@ def test_node_adapts_online_and_saves_what_it_serves(ros_context, hazy_scenes, t
     np.testing.assert_allclose(again[valid], last[valid], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_without_adaptation_nothing_changes_and_a_burst_stays_bounded(ros_context, hazy_scenes, tmp_path):
     from test_node import wait_for
 
@@ -311,6 +310,30 @@ def test_without_adaptation_nothing_changes_and_a_burst_stays_bounded(ros_contex
         # every pair of the burst was published or dropped as superseded: nothing queued up behind the learner
         assert stats["published"] + stats["dropped_busy"] == stats["pairs"]
         assert h.count() > n0 and learner.total_steps > steps0  # it learned during the burst
+        # weights made worse on purpose: refused by the check, and the node keeps serving the ones it had
+        import torch
+
+        bad = {k: (v + 0.5 * v.std() * torch.randn_like(v) if v.is_floating_point() and v.numel() > 1 else v)
+               for k, v in learner.engine.weights().items()}
+        learner.candidate = lambda: bad
+        k = 0
+
+        def stream_until_refused(refused: int) -> None:
+            nonlocal k
+            while learner.refused == refused and k < 1200:
+                s = scenes[k % len(scenes)]
+                h.publish(60 * SEC + k * SEC // 10, s.left, s.right, rig=s.rig, info=False)
+                k += 1
+                time.sleep(0.1)
+            assert learner.refused > refused, learner.status()
+
+        stream_until_refused(learner.refused)  # a check already under way may still have handed over
+        served, version0, n1 = learner.engine.weights(), learner.version, h.count()
+        stream_until_refused(learner.refused)
+        assert learner.version == version0
+        assert all(torch.equal(served[key], v) for key, v in learner.engine.weights().items())
+        wait_for(lambda: h.count() > n1 + 2, 30, "outputs after the refusal")
+        del learner.candidate
         assert h.node.set_parameters([rclpy_parameter("adapt.reset", True)])[0].successful
         wait_for(lambda: learner.version == 0 and "reset" in learner.last_check, 30, "the reset")
         wait_for(lambda: h.node.get_parameter("adapt.reset").value is False, 10, "adapt.reset to flip back")
