@@ -46,7 +46,18 @@ def one_line(exc: BaseException) -> str:
 
 
 def run_cli(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
-    """Call ``main(argv)``; user errors -> ``error: ...`` on stderr and exit code 2."""
+    """Call ``main(argv)`` with the package's log records printed plainly on stdout (the CLIs report
+    through ``logging``; progress bars stay on stderr); user errors -> ``error: ...`` on stderr and
+    exit code 2."""
+    import logging
+
+    logger = logging.getLogger("cot_stereo_ros")
+    handler = logging.StreamHandler(sys.stdout)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    level, propagate = logger.level, logger.propagate
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
     try:
         return main(argv)
     except KeyboardInterrupt:
@@ -57,3 +68,7 @@ def run_cli(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | N
             raise
         print(f"error: {one_line(exc)}", file=sys.stderr)
         return EXIT_USER_ERROR
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+        logger.propagate = propagate

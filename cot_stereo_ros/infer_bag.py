@@ -14,6 +14,7 @@ with ``--format sqlite3``). The bag appears whole or not at all.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from pathlib import Path
@@ -112,7 +113,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     want = ["disparity", "occlusion"] + (["depth"] if args.depth else []) + (["disparity_image"] if args.color else [])
     progress = not args.no_progress and sys.stderr.isatty()
     n = 0
-    with BagSource(paths, opts, log=print, progress=progress) as src:  # bag problems first, then the model
+    log = logging.getLogger(__name__)
+    with BagSource(paths, opts, log=log.info, progress=progress) as src:  # bag problems first, then the model
         from cot_stereo_ros.engine import StereoEngine
 
         if args.checkpoint is None:
@@ -126,7 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         blend = {} if args.lr_blend is None else {"lr_blend": args.lr_blend}
         res = resolve_profile(args.profile or "accurate", {"scale": args.scale, "precision": args.precision,
                                                            "fill_inconsistent": args.fill_inconsistent}, device=args.device)
-        print(res.summary())
+        log.info(res.summary())
         st = res.settings
         if st["occlusion"] == "none":
             want.remove("occlusion")
@@ -151,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if pending[0]:
                     pending[0] = False
                     scale, _ = engine.calibrate_scale(pair.left, pair.right)
-                    print(f"profile realtime: scale {scale:g} (one view no slower than SGBM on this CPU)")
+                    log.info(f"profile realtime: scale {scale:g} (one view no slower than SGBM on this CPU)")
                 result = engine.infer(pair.left, pair.right)
                 rig = src.report.rig
                 if rig is not None and (rig.width, rig.height) != (pair.left.shape[1], pair.left.shape[0]):
@@ -171,9 +173,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if n == 0:
                 raise BagError(no_pairs_message(src.report))
         for line in src.report.summary_lines():
-            print(line)
+            log.info(line)
     added = ", ".join(topics.values()) + (f", {rect_topic}" if src.report.rectified_by_us else "")
-    print(f"wrote {out} ({fmt}): {n} pairs, added {added}; took {time.monotonic() - t0:.1f} s")
+    log.info(f"wrote {out} ({fmt}): {n} pairs, added {added}; took {time.monotonic() - t0:.1f} s")
     return 0
 
 

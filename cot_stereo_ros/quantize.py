@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import logging
 import os
 import sys
 import tempfile
@@ -180,7 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     pairs = itertools.chain(folder_pairs(args.calibration, h, w, args.max_pairs) if args.calibration else (),
                             synthetic_pairs(h, w, args.synthetic))
     out = quantize_model(args.checkpoint, args.out, h, w, pairs)
-    print(f"wrote {out} (int8 convolutions, {'full-range' if has_vnni() else '7-bit'} weights)")
+    logging.getLogger(__name__).info(f"wrote {out} (int8 convolutions, {'full-range' if has_vnni() else '7-bit'} weights)")
     return 0
 
 

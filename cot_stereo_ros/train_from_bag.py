@@ -16,6 +16,7 @@ import argparse
 import copy
 import io
 import json
+import logging
 import math
 import sys
 import time
@@ -416,7 +417,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     tolerance = float((cfg.get("safety") or {}).get("tolerance", 0.0))
     out = Path(args.out) if args.out else Path("runs") / "train_from_bag" / bag_paths[0].stem
     progress = not args.no_progress and sys.stderr.isatty()
-    say = print
+    log = logging.getLogger(__name__)
+    say = log.info
 
     say(f"train_from_bag: {', '.join(map(str, bag_paths))} -> {out}")
     say(f"init: {init if init else 'scratch (random weights)'}")
@@ -486,11 +488,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     with atomic_write(adapted) as f:
         f.write(Path(init_ckpt if keep_start else result.checkpoint).read_bytes())
     if verdict == "worse":
-        say(f"WARNING: the adapted network is worse on the held-out pairs (photometric error {before.l1_in_view:.3f} "
-            f"-> {after.l1_in_view:.3f}, tolerance {100 * tolerance:g} %): "
-            + (f"{adapted} holds the adapted weights anyway (--keep-worse)" if args.keep_worse else
-               f"{adapted} holds the STARTING weights; the adapted ones stay in {result.checkpoint} "
-               "(--keep-worse to write them)"))
+        kept = (f"{adapted} holds the adapted weights anyway (--keep-worse)" if args.keep_worse else
+                f"{adapted} holds the STARTING weights; the adapted ones stay in {result.checkpoint} "
+                "(--keep-worse to write them)")
+        log.warning(f"WARNING: the adapted network is worse on the held-out pairs (photometric error "
+                    f"{before.l1_in_view:.3f} -> {after.l1_in_view:.3f}, tolerance {100 * tolerance:g} %): {kept}")
     elif verdict == "unchecked":
         say("note: no held-out pairs, so the adapted network was not checked against the starting weights")
     with atomic_write(out / "loss_curve.png") as f:
