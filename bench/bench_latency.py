@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-SIZES = {"full": (375, 1242), "half": (188, 621)}
+SIZES = {"full": (375, 1242), "half": (188, 621), "vga": (480, 640)}
 
 
 def _sgbm():

@@ -11,7 +11,8 @@ Groups (each scored on all pixels with ground truth and on the non-occluded ones
 Configurations (``--configs``): ``node`` (what disparity_node publishes with its shipped defaults:
 the two-view pass with the left-right fill and blend), ``network`` (the left view's estimate
 alone), ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has
-it, else fp32), ``int8`` (the left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``;
+it, else fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8),
+``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``int8`` (the left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``;
 not in the default set: each image size is quantised once, about half a minute) and ``sgbm``
 (``baselines.sgbm_disparity``, KITTI-filled by the metrics). SGBM's
 range is the scene's ``ndisp`` from ``calib.txt`` rounded up to 16 where it is plausible (below
@@ -29,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import tempfile
 import time
@@ -40,7 +42,7 @@ import numpy as np
 from cot_stereo_ros.evaluate import json_safe
 
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
-CONFIGS = ("node", "network", "realtime", "sgbm", "int8")
+CONFIGS = ("node", "network", "realtime", "sgbm", "int8", "balanced", "realtime@SCALE")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
@@ -79,6 +81,11 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
                 eng = StereoEngine(ckpt, fill_inconsistent=True)
             elif cfg == "network":
                 eng = StereoEngine(ckpt, occlusion="none")
+            elif cfg == "balanced":  # profile balanced: both views and the fill on images resized to 0.8
+                eng = StereoEngine(ckpt, fill_inconsistent=True, scale=0.8, precision=fastest_precision("cpu")[0])
+            elif cfg.startswith("realtime@"):  # profile realtime at a fixed scale (what it measured on a CPU)
+                eng = StereoEngine(ckpt, occlusion="none", scale=float(cfg.split("@", 1)[1]),
+                                   precision=fastest_precision("cpu")[0])
             elif cfg == "int8":  # the network alone, ONNX Runtime int8 (quantised per image size, cached)
                 eng = StereoEngine(ckpt, backend="onnxruntime", precision="int8", occlusion="none")
             else:
@@ -163,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     groups = [g for g in args.groups.split(",") if g]
     configs = [c for c in args.configs.split(",") if c]
-    bad = [g for g in groups if g not in GROUPS] + [c for c in configs if c not in CONFIGS]
+    bad = [g for g in groups if g not in GROUPS] + [c for c in configs if c not in CONFIGS
+                                                    and not re.fullmatch(r"realtime@(0\.\d+|1(\.0)?)", c)]
     if bad:
         p.error(f"unknown group/config {bad} (groups: {GROUPS}, configs: {CONFIGS})")
     checkpoints: dict[str, str | None] = {}
