@@ -12,8 +12,9 @@ Configurations (``--configs``): ``node`` (what disparity_node publishes with its
 the two-view pass with the left-right fill and blend), ``network`` (the left view's estimate
 alone), ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has
 it, else fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8),
-``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``int8`` (the left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``;
-not in the default set: each image size is quantised once, about half a minute) and ``sgbm``
+``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``int8`` (the
+left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``; not in the default set:
+each image size is quantised once, about half a minute) and ``sgbm``
 (``baselines.sgbm_disparity``, KITTI-filled by the metrics). SGBM's
 range is the scene's ``ndisp`` from ``calib.txt`` rounded up to 16 where it is plausible (below
 half the width: Middlebury), else 128 (KITTI, ETH3D, whose calib.txt says ndisp = width).
