@@ -159,7 +159,8 @@ def score_snapshots(snapshots: list, held: list, kitti: Path | None) -> list[dic
 
     engine = StereoEngine(occlusion="lrcheck")
     node = StereoEngine(fill_inconsistent=True)
-    truth = [p for p in (open_folder(kitti)[i] for i in range(len(open_folder(kitti)))) if p.disp is not None] if kitti else []
+    reader = open_folder(kitti) if kitti else []
+    truth = [p for p in (reader[i] for i in range(len(reader))) if p.disp is not None]
     out = []
     for t, weights, _ in snapshots:
         engine.load_weights(weights)

@@ -169,7 +169,7 @@ class _OnnxRunner:
         return torch.from_numpy(out[:, :, :h, :w].copy())
 
 
-def _image_tensor(batch: np.ndarray) -> torch.Tensor:
+def image_tensor(batch: np.ndarray) -> torch.Tensor:
     """NxHxWx3 uint8 -> Nx3xHxW float in [0, 1]. Read-only arrays (decoded straight from a message
     buffer) are copied as uint8 first: torch warns about sharing memory it cannot write."""
     a = np.ascontiguousarray(batch)
@@ -334,11 +334,9 @@ class StereoEngine:
         want_occ = self.occlusion != "none" and occlusion is not False
         two_views = want_occ or self.fill_inconsistent
         n, h, w, _ = lnp.shape
-        hs, ws = h, w
-        if self.scale < 1.0:  # area-averaged resize of the uint8 images (OpenCV: 3-5x cheaper than torch's antialias)
-            hs, ws = max(1, round(h * self.scale)), max(1, round(w * self.scale))
-            lnp, rnp = _resize_batch(lnp, ws, hs, cv2.INTER_AREA), _resize_batch(rnp, ws, hs, cv2.INTER_AREA)
-        lt, rt = _image_tensor(lnp), _image_tensor(rnp)
+        lnp, rnp = scale_images(lnp, self.scale), scale_images(rnp, self.scale)
+        hs, ws = lnp.shape[1:3]
+        lt, rt = image_tensor(lnp), image_tensor(rnp)
         with self._lock, torch.inference_mode():
             occ = None
             if two_views:  # right view = flip(net(flip(R), flip(L))), batched with the left pass
@@ -360,6 +358,15 @@ class StereoEngine:
             disp_np = disp_np[0]
             occ_np = occ_np[0] if occ_np is not None else None
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
+
+
+def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:
+    """NxHxWx3 uint8 images as the network sees them at inference ``scale``: area-averaged to
+    ``round(H * scale)`` x ``round(W * scale)`` (OpenCV: 3-5x cheaper than torch's antialias)."""
+    if scale >= 1.0:
+        return batch
+    n, h, w = batch.shape[:3]
+    return _resize_batch(batch, max(1, round(w * scale)), max(1, round(h * scale)), cv2.INTER_AREA)
 
 
 def _resize_batch(a: np.ndarray, width: int, height: int, interpolation: int) -> np.ndarray:

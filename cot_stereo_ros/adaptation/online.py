@@ -36,7 +36,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-import cv2
 import numpy as np
 import torch
 
@@ -98,8 +97,14 @@ class DutyCycle:
         return busy / max(now - lo, 1e-6)
 
 
-def _as_tensor(img: np.ndarray, device: torch.device) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0).to(device)
+def unavailable_reason(engine: Any) -> str | None:
+    """Why online adaptation cannot run with ``engine``, or None (the node asks before enabling)."""
+    from cot_stereo_ros.engine import StereoEngine
+
+    if not isinstance(engine, StereoEngine) or engine.model is None or engine.backend != "torch":
+        return ("online adaptation needs the torch backend (backend:=torch): the learner trains the network "
+                "the engine serves")
+    return None
 
 
 class OnlineLearner:
@@ -114,9 +119,9 @@ class OnlineLearner:
         from cot_stereo_ros.training.augment import AugmentConfig
         from cot_stereo_ros.training.coteach import CoTeachConfig
 
-        if not isinstance(engine, StereoEngine) or engine.model is None or engine.backend != "torch":
-            raise OnlineError("online adaptation needs the torch backend (backend:=torch): the learner trains the "
-                              "network the engine serves")
+        reason = unavailable_reason(engine)
+        if reason is not None:
+            raise OnlineError(reason)
         self.engine, self.settings, self._busy, self._log = engine, settings, busy, log
         cfg = online_settings(config)
         self.cfg = cfg
@@ -314,30 +319,26 @@ class OnlineLearner:
 
     def _admit(self, left: np.ndarray, right: np.ndarray) -> None:
         """Into the reservoir at the engine's inference scale, with proxy labels."""
-        from cot_stereo_ros.proxy import proxy_labels
+        from cot_stereo_ros.engine import scale_images
 
-        scale = float(getattr(self.engine, "scale", 1.0))
-        if scale < 1.0:
-            h, w = left.shape[:2]
-            size = (max(1, round(w * scale)), max(1, round(h * scale)))
-            left, right = (cv2.resize(x, size, interpolation=cv2.INTER_AREA) for x in (left, right))
+        left, right = scale_images(np.stack([left, right]), float(getattr(self.engine, "scale", 1.0)))
         entries = self.reservoir.train_entries() or self.reservoir.held_out()
         if entries and entries[0].left.shape != left.shape:
             self._log("warn", f"online adaptation: frame size changed ({entries[0].left.shape[1]}x"
                       f"{entries[0].left.shape[0]} -> {left.shape[1]}x{left.shape[0]}): the pair memory starts over")
             self.reservoir.clear()
-        if self.reservoir.similar_to_last(left):
-            self.reservoir.offer(left, right)  # counted as similar, nothing computed
-            return
-        extras = {}
-        if self.proxy_cfg is not None:
-            pcfg = self.proxy_cfg
-            fit = max(16, min(pcfg.num_disp, left.shape[1] // 2) // 16 * 16)  # a range the image can hold
-            if fit != pcfg.num_disp:
-                pcfg = dataclasses.replace(pcfg, num_disp=fit)
-            d, ok = proxy_labels(left, right, pcfg)
-            extras = {"proxy": d, "proxy_valid": ok}
-        self.reservoir.offer(left, right, extras)
+        self.reservoir.offer(left, right, (lambda: self._labels(left, right)) if self.proxy_cfg is not None else None)
+
+    def _labels(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+        """SGBM proxy labels of an admitted pair, in a disparity range the image can hold."""
+        from cot_stereo_ros.proxy import proxy_labels
+
+        pcfg = self.proxy_cfg
+        fit = max(16, min(pcfg.num_disp, left.shape[1] // 2) // 16 * 16)
+        if fit != pcfg.num_disp:
+            pcfg = dataclasses.replace(pcfg, num_disp=fit)
+        d, ok = proxy_labels(left, right, pcfg)
+        return {"proxy": d, "proxy_valid": ok}
 
     # -- the learning step ----------------------------------------------------------------------
     def _build_learner(self, weights: Mapping[str, torch.Tensor]) -> None:
@@ -361,16 +362,19 @@ class OnlineLearner:
         """A shared-size random crop of each entry, stacked, on the learner's device."""
         h, w = entries[0].left.shape[:2]
         ch, cw = min(self._crop[0], h), min(self._crop[1], w)
-        samples: dict[str, list[torch.Tensor]] = collections.defaultdict(list)
+        from cot_stereo_ros.engine import image_tensor
+
+        crops: dict[str, list[np.ndarray]] = collections.defaultdict(list)
         for e in entries:
             y0, x0 = int(self._rng.integers(0, h - ch + 1)), int(self._rng.integers(0, w - cw + 1))
             win = (slice(y0, y0 + ch), slice(x0, x0 + cw))
-            samples["left"].append(_as_tensor(e.left[win], self.device))
-            samples["right"].append(_as_tensor(e.right[win], self.device))
+            crops["left"].append(e.left[win])
+            crops["right"].append(e.right[win])
             for key in ("proxy", "proxy_valid"):
                 if key in e.extras:
-                    samples[key].append(torch.from_numpy(np.ascontiguousarray(e.extras[key][win]))[None].to(self.device))
-        return {k: torch.stack(v) for k, v in samples.items()}
+                    crops[key].append(e.extras[key][win][None])
+        return {k: (image_tensor(np.stack(v)) if k in ("left", "right") else torch.from_numpy(np.stack(v))).to(self.device)
+                for k, v in crops.items()}
 
     def _step(self) -> dict[str, float]:
         """One step of the recipe (Algorithm 1, lines 4-8) on reservoir pairs."""
@@ -426,18 +430,9 @@ class OnlineLearner:
                 self.last_check = "waiting for held-out pairs"
             return
         pairs = [(e.left, e.right) for e in held]
-        t0 = time.monotonic()
         version_now = self.reservoir.held_out_version
-        if self._start_score is None or self._start_score[0] != version_now:
-            self._start_score = (version_now, self._score(self.start_weights, pairs))
-        if self._served_score is None or self._served_score[0] != (version_now, self.version):
-            self._served_score = ((version_now, self.version), self._score(self._served, pairs))
-        start, served = self._start_score[1], self._served_score[1]
         cand_weights = self.candidate()
-        cand = self._score(cand_weights, pairs)
-        t1 = time.monotonic()
-        self._duty.add(t0, t1)
-        self.time_s += t1 - t0
+        start, served, cand = self._timed(self._scores, pairs, version_now, cand_weights)
         worse = (verdict(served, cand, self._tolerance) == "worse"
                  or (self._lr_tolerance is not None
                      and verdict(start, cand, float("inf"), float(self._lr_tolerance)) == "worse"))
@@ -455,6 +450,15 @@ class OnlineLearner:
             self.failures_in_row = 0
             self.last_check = f"handed over version {self.version} ({text})"
             self._served_score = ((version_now, self.version), cand)
+
+    def _scores(self, pairs: list, version_now: int, cand_weights: Mapping[str, torch.Tensor]) -> tuple[Score, ...]:
+        """Scores of the starting weights, the weights in use (both kept while the held-out set and
+        the version stay) and the candidate on the held-out pairs."""
+        if self._start_score is None or self._start_score[0] != version_now:
+            self._start_score = (version_now, self._score(self.start_weights, pairs))
+        if self._served_score is None or self._served_score[0] != (version_now, self.version):
+            self._served_score = ((version_now, self.version), self._score(self._served, pairs))
+        return self._start_score[1], self._served_score[1], self._score(cand_weights, pairs)
 
     def _refuse(self, text: str) -> None:
         with self._lock:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import threading
-from typing import Any
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -60,23 +60,24 @@ class PairReservoir:
         self.skipped_similar = 0
         self.held_out_version = 0  # changes whenever the held-out set does (scores of it go stale)
 
-    def similar_to_last(self, left: np.ndarray) -> bool:
-        """Whether ``left`` is a near-duplicate of the last admitted left image."""
-        if self.min_change <= 0 or self._last_thumb is None:
-            return False
-        thumb = thumbnail(left)
-        return thumb.shape == self._last_thumb.shape and float(np.abs(thumb - self._last_thumb).mean()) < self.min_change
-
-    def offer(self, left: np.ndarray, right: np.ndarray, extras: dict[str, Any] | None = None) -> str:
-        """Admit a pair unless it is a near-duplicate; returns 'train', 'held_out' or 'similar'."""
+    def offer(self, left: np.ndarray, right: np.ndarray,
+              extras: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None) -> str:
+        """Admit a pair unless it is a near-duplicate; returns 'train', 'held_out' or 'similar'.
+        ``extras`` (or, when callable, what it returns: computed only for an admitted pair) is kept
+        with the pair."""
+        thumb = thumbnail(left) if self.min_change > 0 else None
         with self._lock:
-            if self.similar_to_last(left):
+            last = self._last_thumb
+            if (thumb is not None and last is not None and thumb.shape == last.shape
+                    and float(np.abs(thumb - last).mean()) < self.min_change):
                 self.skipped_similar += 1
                 return "similar"
-            self._last_thumb = thumbnail(left) if self.min_change > 0 else None
-            entry = Entry(left, right, dict(extras or {}), self.admitted)
+            self._last_thumb = thumb
+            serial = self.admitted
             self.admitted += 1
-            if self._held.maxlen and entry.serial % self.held_out_every == self.held_out_every - 1:
+        entry = Entry(left, right, dict((extras() if callable(extras) else extras) or {}), serial)
+        with self._lock:
+            if self._held.maxlen and serial % self.held_out_every == self.held_out_every - 1:
                 self._held.append(entry)
                 self.held_out_version += 1
                 return "held_out"

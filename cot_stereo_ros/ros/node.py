@@ -334,11 +334,10 @@ class DisparityNode(Node):
     # --- online adaptation -----------------------------------------------------------------------
     def _adaptation_unavailable(self) -> str | None:
         """Why this node's engine cannot adapt online, or None."""
-        from cot_stereo_ros.engine import StereoEngine
+        from cot_stereo_ros.adaptation.online import unavailable_reason
 
-        if not isinstance(self.engine, StereoEngine) or self.engine.backend != "torch":
-            return "adapt.enabled needs the torch backend (backend:=torch): the learner trains the served network"
-        return None
+        reason = unavailable_reason(self.engine)
+        return None if reason is None else f"adapt.enabled: {reason}"
 
     def _online_settings(self) -> Any:
         from cot_stereo_ros.adaptation.online import OnlineSettings
@@ -349,16 +348,12 @@ class DisparityNode(Node):
 
     def _set_adaptation(self, on: bool) -> None:
         """Start (creating the learner on first use) or stop online adaptation."""
-        if on and self._learner is None:
-            reason = self._adaptation_unavailable()
-            if reason is not None:
-                raise ValueError(reason)
+        if on and self._learner is None:  # OnlineError (a ValueError) names an engine that cannot learn
             from cot_stereo_ros.adaptation.online import OnlineLearner
+            from cot_stereo_ros.config import load_yaml
 
             def log(level: str, text: str) -> None:
                 (self.get_logger().info if level == "info" else self.get_logger().warning)(text)
-
-            from cot_stereo_ros.config import load_yaml
 
             path = self._param("adapt.config")
             self._learner = OnlineLearner(self.engine, self._online_settings(), load_yaml(path) if path else None,
