@@ -1,6 +1,7 @@
 """Shared pytest fixtures."""
 from __future__ import annotations
 
+import itertools
 import os
 import random
 
@@ -21,11 +22,18 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
+_DOMAINS = itertools.count()
+
+
 @pytest.fixture
 def ros_context():
-    """An rclpy context of its own, on a random ROS domain so parallel test workers never cross-talk."""
+    """An rclpy context of its own, on a ROS domain of its own: the parallel test workers use
+    disjoint ranges, and each test a new domain of its worker's range, so nothing a previous test's
+    node still sends (a frame in flight while it shut down) reaches the next test."""
     rclpy = pytest.importorskip("rclpy")
-    os.environ["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 200))
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:]
+    index = int(worker) if worker.isdigit() else random.Random(os.getpid()).randrange(4)
+    os.environ["ROS_DOMAIN_ID"] = str(1 + (index % 4) * 25 + next(_DOMAINS) % 25)  # 1-100: clear of ephemeral ports
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     yield ctx
