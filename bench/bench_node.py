@@ -11,8 +11,11 @@ full-size rgb8 pairs + camera_info over DDS and subscribes to ``disparity``. Ope
   latencies); the output rate the node keeps up (latest wins: the rest are dropped and counted).
 
 Usage: .venv/bin/python bench/bench_node.py [--backbones fast leastereo] [--backends torch onnxruntime]
-Prints a markdown table (pasted into docs/BENCHMARKS.md, "## Node"). Networks use random weights
-(speed does not depend on them).
+       [--profiles accurate balanced realtime]
+Prints a markdown table (pasted into docs/BENCHMARKS.md, "## Node"). Backbones use random weights
+(speed does not depend on them) and the engine settings given here; each of ``--profiles`` is the
+node as a user starts it (``-p profile:=NAME``: the shipped weights, the node's own engine, every
+setting the profile implies; realtime measures its scale on the first pair).
 """
 from __future__ import annotations
 
@@ -57,8 +60,11 @@ class SGBMEngine:
 
 
 def _engines(args: argparse.Namespace, tmp: Path):
-    """(label, backend, factory) for SGBM and every backbone x backend asked for."""
+    """(label, backend, factory) for SGBM, every backbone x backend asked for and every profile
+    (factory None: the node builds its engine from ``profile``)."""
     yield "OpenCV SGBM (stereo_image_proc's matcher)", "-", SGBMEngine
+    for profile in args.profiles:
+        yield f"profile {profile} (shipped weights)", "node's choice", None
     if not args.backbones:
         return
     from cot_stereo_ros.engine import StereoEngine
@@ -154,7 +160,7 @@ def probe(args: argparse.Namespace) -> int:
 
 
 # --- the node side ----------------------------------------------------------------------------------
-def _measure(engine, args: argparse.Namespace) -> dict:
+def _measure(engine, args: argparse.Namespace, profile: str | None = None) -> dict:
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
@@ -164,6 +170,8 @@ def _measure(engine, args: argparse.Namespace) -> dict:
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     overrides = [Parameter("warn_throttle_seconds", value=60.0)]
+    if profile is not None:
+        overrides.append(Parameter("profile", value=profile))
     if args.reliable:  # best effort loses fragments of large images over UDP (Fast DDS, no shared memory)
         overrides += [Parameter(f"qos_overrides./{s}/image_rect.subscription.reliability", value="reliable")
                       for s in ("left", "right")]
@@ -196,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--backbones", nargs="*", default=["fast", "leastereo"])
     ap.add_argument("--backends", nargs="+", default=["torch", "onnxruntime"])
+    ap.add_argument("--profiles", nargs="*", default=[], help="also the node as started with -p profile:=NAME")
     ap.add_argument("--frames", type=int, default=5, help="latency samples per engine (at most)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--seconds", type=float, default=10.0, help="sustained-rate window (at least 3 latencies)")
@@ -213,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=375)
     ap.add_argument("--probe-timeout", type=float, default=3600.0)
     ap.add_argument("--reliable", action="store_true", help="reliable image subscriptions (qos_overrides)")
+    ap.add_argument("--dds-profile", default="shipped",
+                    help="FASTRTPS_DEFAULT_PROFILES_FILE of both processes: 'shipped' (config/fastdds_large_images.xml, "
+                         "shared memory: what the README tells users), 'none' (Fast DDS defaults, UDP) or a path")
     ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.probe:
@@ -222,12 +234,19 @@ def main(argv: list[str] | None = None) -> int:
     else:
         os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(150, 230)))
+    if args.dds_profile == "shipped":
+        from cot_stereo_ros.config import config_path
+
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(config_path("fastdds_large_images.xml"))
+    elif args.dds_profile != "none":
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(args.dds_profile).resolve())
     load0 = os.getloadavg()[0]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for label, backend, factory in _engines(args, Path(tmp)):
             try:
-                r = _measure(factory(), args)
+                profile = label.split()[1] if factory is None else None
+                r = _measure(factory() if factory else None, args, profile)
             except Exception as exc:  # report and go on with the others
                 print(f"{label} {backend}: failed: {exc}", file=sys.stderr, flush=True)
                 rows.append((label, backend, None))
@@ -239,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr, flush=True)
     print(f"\n{args.width}x{args.height} rgb8 pairs, {platform.machine()}, {os.cpu_count()} CPUs, scale {args.scale:g}, "
           f"up to {args.frames} latency samples, sustained window >= {args.seconds:g} s at {args.input_hz:g} Hz "
-          f"input; precision {args.precision}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
+          f"input; precision {args.precision}; DDS profile {args.dds_profile}; "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
           f"load average {load0:.1f} at start, "
           f"{os.getloadavg()[0]:.1f} at end\n")
     print("| engine | backend | latency median (ms) | latency max (ms) | of which inference (ms) | samples | "

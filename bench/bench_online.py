@@ -37,9 +37,10 @@ def drive_pairs(data: Path, cache_root: str | None) -> tuple[list, list]:
     from cot_stereo_ros.bags.dataset import split_indices
     from cot_stereo_ros.bags.reader import resolve_bag_paths
     from cot_stereo_ros.bags.cache import build_cache
-    from cot_stereo_ros.train_from_bag import extract_options, shipped_settings
+    from cot_stereo_ros.adaptation.offline import extract_options
+    from cot_stereo_ros.adaptation.recipe import offline_settings
 
-    cfg = shipped_settings()
+    cfg = offline_settings()
     cfg["select"].update({"rate_hz": None, "min_change": 0.0, "max_pairs": None})
     cache, _ = build_cache(resolve_bag_paths([str(data / "kitti_raw_0001_drive")]), extract_options(cfg), cache_root,
                            log=lambda s: None)

@@ -277,9 +277,11 @@ def test_out_of_disk_while_writing_the_checkpoint(tiny_bag, capsys, tmp_path, mo
 
 
 def test_every_trainer_key_can_be_set_and_typos_still_fail():
+    from cot_stereo_ros.adaptation.offline import trainer_config
+
     parse = lambda *a: train_from_bag.load_settings(train_from_bag.build_parser().parse_args(["x.bag", *a]))  # noqa: E731
     cfg = parse("--set", "train.coteach.l1=0.5", "--set", "train.optim.lr=2e-4", "--batch-size", "3")
-    tcfg = train_from_bag.trainer_config(cfg)
+    tcfg = trainer_config(cfg)
     assert tcfg["coteach"]["l1"] == 0.5 and tcfg["optim"]["lr"] == 2e-4 and tcfg["data"]["batch_size"] == 3
     assert tcfg["data"]["crop"] == [256, 512]  # train_from_bag.yaml's own override survives
     from cot_stereo_ros.config import ConfigError

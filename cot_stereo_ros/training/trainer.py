@@ -354,164 +354,222 @@ def train(
     """
     out_dir = Path(out_dir)
     remove_stale_temporaries(out_dir)  # left by a run killed mid-write (kill -9)
-    state = None
-    if resume:
-        state = load_state(out_dir / "state.pt")
-        cfg = _resumed_config(state["config"], cfg)
-    cfg = copy.deepcopy(dict(cfg))
+    state = load_state(out_dir / "state.pt") if resume else None
+    cfg = copy.deepcopy(dict(_resumed_config(state["config"], cfg) if state else cfg))
     _check_config(cfg)
-    try:
-        ct = CoTeachConfig.from_dict(cfg["coteach"])
-        acfg = aug.AugmentConfig.from_dict(cfg["augment"])
-        camera_cfg = CameraConfig.from_dict(cfg.get("camera"))
-    except ValueError as exc:
-        raise TrainError(str(exc)) from None
     device = _device(str(cfg.get("device", "auto")))
-    seed = int(cfg.get("seed", 0))
-
     with _distributed(device) as (rank, world), _StopFlag() as stop:
-        is_main = rank == 0
-        batch = int(cfg["data"]["batch_size"])
-        n = len(train_set)
-        spe = n // (batch * world)
-        if spe < 1:
-            raise TrainError(f"the training set has {n} pairs, fewer than one step needs "
-                             f"(batch_size {batch} x {world} process(es))")
-        sch = cfg["schedule"]
-        total = int(sch["steps"]) if sch.get("steps") else int(sch["epochs"]) * spe
-        if total < 1:
-            raise TrainError("schedule: T_max must be at least one step (set schedule.steps or schedule.epochs)")
-        budget_steps = min(total, int(cfg["budget"]["steps"])) if cfg["budget"].get("steps") else total
-        time_budget = float(cfg["budget"]["time_s"]) if cfg["budget"].get("time_s") else math.inf
+        run = _Run(cfg, train_set, val_set, init, out_dir, state, device, rank, world)
+        run.validate_at_start()
+        try:
+            for batch in run.batches():
+                logs = run.step(batch)
+                run.log(logs)
+                if run.checkpoint_due():
+                    run.save()
+                if _agree_stop(stop.set or run.out_of_time(), world, device):
+                    run.interrupted = stop.set
+                    break
+        except KeyboardInterrupt:  # a second Ctrl-C: still leave a consistent state behind
+            run.interrupted = True
+        finally:
+            run.close_progress()
+        run.finish()
+    return run.result()
 
-        nets = _build_networks(cfg, ct.num_networks, None if state else init, seed)
-        if acfg.max_disp is None:
-            acfg.max_disp = float(nets[0].max_disp)
-        step, history, elapsed0 = 0, [], 0.0
-        if state is not None:
-            for net, sd in zip(nets, state["nets"]):
-                net.load_state_dict(sd)
-            step, history, elapsed0 = int(state["step"]), list(state["history"]), float(state["elapsed"])
-        nets = [net.to(device).train() for net in nets]
-        opt_cfg = cfg["optim"]
-        opts = [torch.optim.Adam(net.parameters(), lr=float(opt_cfg["lr"]), betas=tuple(opt_cfg["betas"]),
-                                 weight_decay=float(opt_cfg["weight_decay"])) for net in nets]
-        if state is not None:
-            for opt, sd in zip(opts, state["opts"]):
-                opt.load_state_dict(sd)
-        models = nets
-        start_net = None  # network A's starting weights, when the proxy labels' agreement test needs them
-        if ct.proxy > 0 and ct.mode != "supervised":
-            train_set, start_net = _with_proxy_labels(train_set, cfg.get("proxy"), models[0], state)
-        prior_net = prior_network(models[0], ct.l3 if ct.mode != "supervised" else 0.0, state)  # no L_ph there
-        emas = weight_averages(models, opt_cfg.get("ema"), state)
-        saved = [e.module for e in emas] if emas else models  # what is validated and written out
+
+class _Run:
+    """The moving parts of one training run (built from the config and an optional saved state)
+    and the loop's named steps: ``step`` (one co-teaching update), ``log`` (metrics, validation,
+    progress), ``save`` (state.pt and network_a.pt), ``finish``."""
+
+    def __init__(self, cfg: dict[str, Any], train_set: Dataset, val_set: Dataset | None, init: str | Path | None,
+                 out_dir: Path, state: Mapping[str, Any] | None, device: torch.device, rank: int, world: int) -> None:
+        try:
+            self.ct = CoTeachConfig.from_dict(cfg["coteach"])
+            self.acfg = aug.AugmentConfig.from_dict(cfg["augment"])
+            self.camera = CameraConfig.from_dict(cfg.get("camera"))
+        except ValueError as exc:
+            raise TrainError(str(exc)) from None
+        self.cfg, self.val_set, self.out_dir, self.device = cfg, val_set, out_dir, device
+        self.rank, self.world, self.is_main = rank, world, rank == 0
+        self.seed = int(cfg.get("seed", 0))
+        self._plan_length(len(train_set))
+        self._build_networks(init, state)
+        self.train_set, self.start_net = train_set, None  # start_net: A's starting weights, for the proxy agreement test
+        if self.ct.proxy > 0 and self.ct.mode != "supervised":
+            self.train_set, self.start_net = _with_proxy_labels(train_set, cfg.get("proxy"), self.models[0], state)
+        self.prior = prior_network(self.models[0], self.ct.l3 if self.ct.mode != "supervised" else 0.0, state)  # no L_ph there
+        self.emas = weight_averages(self.models, cfg["optim"].get("ema"), state)
+        self.saved = [e.module for e in self.emas] if self.emas else self.models  # what is validated and written out
+        self.nets = self.models
         if world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
-            nets = [DDP(net, device_ids=[device.index] if device.type == "cuda" else None) for net in nets]
+            self.nets = [DDP(m, device_ids=[device.index] if device.type == "cuda" else None) for m in self.models]
+        self.writer = _Logger(out_dir, bool(cfg["log"]["tensorboard"]), self.step_no) if self.is_main else None
+        self.bar = None
+        if self.is_main and cfg["log"]["progress"]:
+            from tqdm import tqdm
 
-        def R_at(s: int) -> float:
-            if sch["threshold_unit"] == "epoch":
-                return occlusion_threshold(s // spe, total / spe, float(sch["tau"]), float(sch["tk_fraction"]))
-            return occlusion_threshold(s, total, float(sch["tau"]), float(sch["tk_fraction"]))
+            self.bar = tqdm(total=self.budget_steps, initial=self.step_no, unit="step", dynamic_ncols=True,
+                            desc=self.ct.mode)
+        self.last_val: dict[str, float] | None = None
+        self.rate: float | None = None
+        self.interrupted = False
+        self.t0 = self.t_last = time.monotonic()
 
-        def lr_at(s: int) -> float:
-            return learning_rate(s, total, float(opt_cfg["lr"]), float(opt_cfg["lr_final_ratio"]))
+    # --- set-up
+    def _plan_length(self, n: int) -> None:
+        """Steps per epoch, T_max and the step / time budgets."""
+        cfg = self.cfg
+        self.n, self.batch = n, int(cfg["data"]["batch_size"])
+        self.spe = n // (self.batch * self.world)
+        if self.spe < 1:
+            raise TrainError(f"the training set has {n} pairs, fewer than one step needs "
+                             f"(batch_size {self.batch} x {self.world} process(es))")
+        sch = cfg["schedule"]
+        self.total = int(sch["steps"]) if sch.get("steps") else int(sch["epochs"]) * self.spe
+        if self.total < 1:
+            raise TrainError("schedule: T_max must be at least one step (set schedule.steps or schedule.epochs)")
+        budget = cfg["budget"]
+        self.budget_steps = min(self.total, int(budget["steps"])) if budget.get("steps") else self.total
+        self.time_budget = float(budget["time_s"]) if budget.get("time_s") else math.inf
 
-        crop = tuple(int(c) for c in cfg["data"]["crop"]) if cfg["data"]["crop"] is not None else None
-        workers = int(cfg["data"]["workers"])
-        loader = DataLoader(
-            CropDataset(train_set, crop),
-            batch_sampler=EpochBatchSampler(n, batch, spe, budget_steps, step, seed, rank, world),
-            num_workers=workers, collate_fn=collate, pin_memory=device.type == "cuda",
+    def _build_networks(self, init: str | Path | None, state: Mapping[str, Any] | None) -> None:
+        """Networks and optimisers, fresh or from the saved state (step, history and elapsed time too)."""
+        models = _build_networks(self.cfg, self.ct.num_networks, None if state else init, self.seed)
+        if self.acfg.max_disp is None:
+            self.acfg.max_disp = float(models[0].max_disp)
+        self.step_no, self.history, self.elapsed0 = 0, [], 0.0
+        if state is not None:
+            for m, sd in zip(models, state["nets"]):
+                m.load_state_dict(sd)
+            self.step_no, self.history, self.elapsed0 = int(state["step"]), list(state["history"]), float(state["elapsed"])
+        self.models = [m.to(self.device).train() for m in models]
+        o = self.cfg["optim"]
+        self.opts = [torch.optim.Adam(m.parameters(), lr=float(o["lr"]), betas=tuple(o["betas"]),
+                                      weight_decay=float(o["weight_decay"])) for m in self.models]
+        if state is not None:
+            for opt, sd in zip(self.opts, state["opts"]):
+                opt.load_state_dict(sd)
+
+    # --- schedules
+    def R_at(self, s: int) -> float:
+        """R(T) of step ``s`` (T in epochs or steps, ``schedule.threshold_unit``)."""
+        sch = self.cfg["schedule"]
+        if sch["threshold_unit"] == "epoch":
+            return occlusion_threshold(s // self.spe, self.total / self.spe, float(sch["tau"]), float(sch["tk_fraction"]))
+        return occlusion_threshold(s, self.total, float(sch["tau"]), float(sch["tk_fraction"]))
+
+    def lr_at(self, s: int) -> float:
+        o = self.cfg["optim"]
+        return learning_rate(s, self.total, float(o["lr"]), float(o["lr_final_ratio"]))
+
+    # --- the loop's steps
+    def batches(self) -> DataLoader:
+        """This rank's batches from the current step to the step budget."""
+        d = self.cfg["data"]
+        crop = tuple(int(c) for c in d["crop"]) if d["crop"] is not None else None
+        workers = int(d["workers"])
+        return DataLoader(
+            CropDataset(self.train_set, crop),
+            batch_sampler=EpochBatchSampler(self.n, self.batch, self.spe, self.budget_steps, self.step_no, self.seed,
+                                            self.rank, self.world),
+            num_workers=workers, collate_fn=collate, pin_memory=self.device.type == "cuda",
             persistent_workers=False, prefetch_factor=2 if workers > 0 else None,
         )
 
-        writer = _Logger(out_dir, bool(cfg["log"]["tensorboard"]), step) if is_main else None
-        bar = None
-        if is_main and cfg["log"]["progress"]:
-            from tqdm import tqdm
+    def step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One update: the step's lr, the prior's and the camera model's inputs, ``coteach_step``, the averages."""
+        step, seed, rank = self.step_no, self.seed, self.rank
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        for opt in self.opts:
+            for group in opt.param_groups:
+                group["lr"] = self.lr_at(step)
+        if self.prior is not None:
+            with torch.no_grad():
+                batch["prior"] = self.prior(batch["left"], batch["right"])
+        if self.camera.enabled and self.ct.mode == "supervised":
+            cam_gen = torch.Generator().manual_seed(seed * 1_000_033 + step * 17 + rank)
+            batch["left"], batch["right"] = apply_camera(self.camera, batch["left"], batch["right"], cam_gen)
+        gen = torch.Generator(device=self.device).manual_seed(seed * 1_000_003 + step * 31 + rank)
+        logs = coteach_step(self.nets, self.opts, batch, self.R_at(step), self.ct, self.acfg, gen)
+        for avg, model in zip(self.emas, self.models):
+            avg.update_parameters(model)
+        self.step_no += 1
+        return logs
 
-            bar = tqdm(total=budget_steps, initial=step, unit="step", dynamic_ncols=True, desc=f"{ct.mode}")
+    def log(self, logs: dict[str, float]) -> None:
+        """The step's timing, a metrics row every ``log.every`` steps, validation every ``log.val_every``."""
+        now = time.monotonic()
+        step_s = now - self.t_last  # this step, data wait included
+        inst = self.batch * self.world / max(step_s, 1e-9)
+        self.rate = inst if self.rate is None else 0.9 * self.rate + 0.1 * inst
+        self.t_last = now
+        if not self.is_main:
+            return
+        step, last = self.step_no, self.step_no == self.budget_steps
+        logs.update({"step": step, "epoch": (step - 1) // self.spe, "lr": self.lr_at(step - 1),
+                     "pairs_per_s": self.rate, "step_s": step_s})
+        if step % int(self.cfg["log"]["every"]) == 0 or last:
+            self.history.append(logs)
+            self.writer.row(logs)
+        if self.val_set is not None and (step % int(self.cfg["log"]["val_every"]) == 0 or last):
+            self.validate()
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{logs['loss']:.4f}", R=f"{logs.get('R', 1.0):.2f}", pairs_s=f"{self.rate:.2f}")
 
-        def save() -> None:
-            if not is_main:
-                return
-            extra = {"step": step, "total_steps": total, "R": R_at(step), "lr": lr_at(step), "mode": ct.mode}
-            _save_state(out_dir / "state.pt", {
-                "format": STATE_FORMAT, "version": STATE_VERSION, "step": step, "total_steps": total,
-                "config": cfg, "nets": [m.state_dict() for m in models], "opts": [o.state_dict() for o in opts],
-                "emas": [e.state_dict() for e in emas] if emas else None,
-                "prior": prior_net.state_dict() if prior_net is not None else None,
-                "start_net": start_net,
-                "history": history, "elapsed": elapsed0 + time.monotonic() - t0,
-            })
-            _save_network_a(out_dir / "network_a.pt", saved[0], cfg, train_set, step, extra)
+    def validate(self) -> None:
+        self.last_val = validate(self.saved[0], self.val_set, self.device)
+        if self.last_val:
+            row = {"step": self.step_no, **self.last_val}
+            self.history.append(row)
+            self.writer.row(row)
 
-        last_val = None
-        t0 = time.monotonic()
-        rate = None
-        interrupted = False
-        if is_main and val_set is not None and cfg["log"]["val_at_start"] and step == 0:
-            last_val = validate(saved[0], val_set, device)
-            if last_val:
-                history.append({"step": 0, **last_val})
-                writer.row({"step": 0, **last_val})
-        t_last = time.monotonic()
-        try:
-            for batch_data in loader:
-                batch_data = {k: v.to(device, non_blocking=True) for k, v in batch_data.items()}
-                for opt in opts:
-                    for group in opt.param_groups:
-                        group["lr"] = lr_at(step)
-                if prior_net is not None:
-                    with torch.no_grad():
-                        batch_data["prior"] = prior_net(batch_data["left"], batch_data["right"])
-                if camera_cfg.enabled and ct.mode == "supervised":
-                    cam_gen = torch.Generator().manual_seed(seed * 1_000_033 + step * 17 + rank)
-                    batch_data["left"], batch_data["right"] = apply_camera(camera_cfg, batch_data["left"],
-                                                                           batch_data["right"], cam_gen)
-                gen = torch.Generator(device=device).manual_seed(seed * 1_000_003 + step * 31 + rank)
-                logs = coteach_step(nets, opts, batch_data, R_at(step), ct, acfg, gen)
-                for avg, model in zip(emas, models):
-                    avg.update_parameters(model)
-                step += 1
-                now = time.monotonic()
-                step_s = now - t_last  # this step, data wait included
-                inst = batch * world / max(step_s, 1e-9)
-                rate = inst if rate is None else 0.9 * rate + 0.1 * inst
-                t_last = now
-                if is_main:
-                    logs.update({"step": step, "epoch": (step - 1) // spe, "lr": lr_at(step - 1), "pairs_per_s": rate,
-                                 "step_s": step_s})
-                    if step % int(cfg["log"]["every"]) == 0 or step == budget_steps:
-                        history.append(logs)
-                        writer.row(logs)
-                    if val_set is not None and (step % int(cfg["log"]["val_every"]) == 0 or step == budget_steps):
-                        last_val = validate(saved[0], val_set, device)
-                        if last_val:
-                            history.append({"step": step, **last_val})
-                            writer.row({"step": step, **last_val})
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(loss=f"{logs['loss']:.4f}", R=f"{logs.get('R', 1.0):.2f}", pairs_s=f"{rate:.2f}")
-                if step % int(cfg["checkpoint"]["every"]) == 0 and step < budget_steps:
-                    save()
-                if _agree_stop(stop.set or time.monotonic() - t0 > time_budget, world, device):
-                    interrupted = stop.set
-                    break
-        except KeyboardInterrupt:  # a second Ctrl-C: still leave a consistent state behind
-            interrupted = True
-        finally:
-            if bar is not None:
-                bar.close()
-        save()
-        if writer is not None:
-            writer.close()
-        if world > 1:
+    def validate_at_start(self) -> None:
+        if self.is_main and self.val_set is not None and self.cfg["log"]["val_at_start"] and self.step_no == 0:
+            self.validate()
+        self.t_last = time.monotonic()
+
+    def checkpoint_due(self) -> bool:
+        return self.step_no % int(self.cfg["checkpoint"]["every"]) == 0 and self.step_no < self.budget_steps
+
+    def out_of_time(self) -> bool:
+        return time.monotonic() - self.t0 > self.time_budget
+
+    def save(self) -> None:
+        """state.pt (everything resume needs) and network_a.pt, atomically; rank 0 only."""
+        if not self.is_main:
+            return
+        step = self.step_no
+        extra = {"step": step, "total_steps": self.total, "R": self.R_at(step), "lr": self.lr_at(step), "mode": self.ct.mode}
+        _save_state(self.out_dir / "state.pt", {
+            "format": STATE_FORMAT, "version": STATE_VERSION, "step": step, "total_steps": self.total,
+            "config": self.cfg, "nets": [m.state_dict() for m in self.models], "opts": [o.state_dict() for o in self.opts],
+            "emas": [e.state_dict() for e in self.emas] if self.emas else None,
+            "prior": self.prior.state_dict() if self.prior is not None else None,
+            "start_net": self.start_net,
+            "history": self.history, "elapsed": self.elapsed0 + time.monotonic() - self.t0,
+        })
+        _save_network_a(self.out_dir / "network_a.pt", self.saved[0], self.cfg, self.train_set, step, extra)
+
+    def close_progress(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def finish(self) -> None:
+        """The last save, the logs closed, and every rank past the end together."""
+        self.save()
+        if self.writer is not None:
+            self.writer.close()
+        if self.world > 1:
             dist.barrier()
-    return TrainResult(out_dir / "network_a.pt", out_dir / "state.pt", step, total, interrupted, history, last_val, saved)
+
+    def result(self) -> TrainResult:
+        return TrainResult(self.out_dir / "network_a.pt", self.out_dir / "state.pt", self.step_no, self.total,
+                           self.interrupted, self.history, self.last_val, self.saved)
 
 
 def _with_proxy_labels(train_set: Dataset, proxy_cfg: Mapping[str, Any] | None, model: torch.nn.Module,

@@ -1,0 +1,346 @@
+"""The offline adaptation workflow behind ``train_from_bag``: pairs -> check -> train -> check.
+
+:func:`adapt` takes the settings of ``config/train_from_bag.yaml`` (already merged with the
+user's flags) and the inputs (bags or folders of rectified pairs), and returns an
+:class:`Adaptation`: the pairs used, the trainer's result, the held-out check before and after,
+and which weights were written as the output. The report (figures, markdown, JSON) is
+:mod:`.report`; the command line is :mod:`cot_stereo_ros.train_from_bag`.
+
+1. **pairs**: bags are extracted (topic discovery, stamp pairing, rectification, frame
+   selection) into the pair cache, reused by later runs on the same bag and settings; folders are
+   read in place. The last ``val_fraction`` of the pairs is held out;
+2. **check before**: the starting weights on the held-out pairs (:mod:`.check`);
+3. **train**: proxy labels computed once (when ``coteach.proxy`` > 0), the step count fitted to
+   the time budget by a 3-step calibration, then ``training.trainer.train`` (resumed when the
+   output folder holds an unfinished run);
+4. **check after**, and the safety rule: adapted weights that are worse on the held-out pairs
+   are not written as the output (the starting weights are, and the log says so) unless forced.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class AdaptError(ValueError):
+    """A train_from_bag run that cannot go ahead (too few pairs, bad init, bad option)."""
+
+
+@dataclasses.dataclass
+class Adaptation:
+    """What :func:`adapt` did (everything the report shows)."""
+
+    inputs: list[Path]
+    out: Path
+    pairs: Any  # the pair source: bags.cache.PairCache or datasets.folder_pairs.FolderPairs
+    cache_reused: bool
+    train_idx: list[int]
+    val_idx: list[int]
+    eval_idx: list[int]  # the held-out pairs scored by the check
+    init: Path | None  # None: scratch
+    before: Any  # check.Score of the starting weights (None without held-out pairs)
+    after: Any  # check.Score of the adapted weights
+    result: Any  # training.trainer.TrainResult
+    verdict: str  # check.VERDICTS
+    tolerance: float
+    kept_start: bool  # the output holds the starting weights (adapted ones worse)
+    checkpoint: Path  # the output: OUT/adapted.pt
+    resumed: bool
+    times: dict[str, float]  # extract, train, total (s)
+
+
+def fmt_time(s: float) -> str:
+    """Seconds as the log shows them (``42 s``, ``3.5 min``)."""
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
+
+
+# ------------------------------------------------------------------------------------- settings
+def extract_options(cfg: dict[str, Any]):
+    """The bag extraction options (:class:`~cot_stereo_ros.bags.reader.ExtractOptions`) of the settings."""
+    from cot_stereo_ros.bags.reader import ExtractOptions
+
+    t, s, sel = cfg["topics"], cfg["sync"], cfg["select"]
+    return ExtractOptions(
+        left=t["left"], right=t["right"], left_info=t["left_info"], right_info=t["right_info"],
+        sync=s["mode"], tolerance_s=float(s["tolerance_s"]), queue_size=int(s["queue_size"]),
+        rectify=cfg["rectify"], start_s=sel["start_s"], end_s=sel["end_s"], rate_hz=sel["rate_hz"],
+        min_change=float(sel["min_change"]), max_pairs=sel["max_pairs"], scale=float(cfg["scale"]),
+    )
+
+
+def trainer_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The trainer's config: the ``train`` section (complete: ``recipe.offline_settings``)."""
+    return copy.deepcopy(cfg["train"])
+
+
+def resolve_init(spec: str | None) -> Path | None:
+    """'default' -> the shipped weights, 'scratch' -> None, else an existing, loadable checkpoint."""
+    from cot_stereo_ros.models.checkpoint import CheckpointError, default_checkpoint_path, read_checkpoint
+
+    if spec == "scratch":
+        return None
+    if spec in (None, "default"):
+        try:
+            return default_checkpoint_path()
+        except CheckpointError as exc:
+            raise AdaptError(f"{exc} (or start from --init scratch / --init PATH)") from None
+    path = Path(spec).expanduser()
+    if not path.is_file():
+        raise AdaptError(f"--init {spec}: no such checkpoint file (use 'default', 'scratch' or a path)")
+    read_checkpoint(path)  # CheckpointError names the problem before any long extraction
+    return path
+
+
+def pair_folders(inputs: Sequence[str | Path]) -> list[Path] | None:
+    """The inputs as folders of rectified pairs, or None when they are bags (checked by the bag reader).
+    A mix, or a folder that is neither, is an AdaptError."""
+    from cot_stereo_ros.datasets.folder_pairs import has_bag_files, is_pair_folder
+
+    paths = [Path(p).expanduser() for p in inputs]
+    kinds = [is_pair_folder(p) for p in paths]
+    if not any(kinds):
+        for p in paths:
+            if p.is_dir() and not (p / "metadata.yaml").is_file() and not has_bag_files(p):
+                raise AdaptError(f"{p}: neither a bag folder (metadata.yaml, .bag/.mcap/.db3 files) nor a folder of "
+                                 "rectified pairs (left/ + right/ images, or a KITTI/Middlebury/ETH3D layout)")
+        return None
+    if not all(kinds):
+        raise AdaptError("give either bags or folders of rectified pairs, not both")
+    return paths
+
+
+# ------------------------------------------------------------------------------------- steps
+def input_paths(inputs: Sequence[str | Path], cfg: dict[str, Any]) -> tuple[list[Path], bool]:
+    """(paths, True for folders of pairs / False for bags), checked: missing paths, non-bags and bad
+    extraction options fail here, before anything long."""
+    from cot_stereo_ros.bags.reader import resolve_bag_paths
+
+    folders = pair_folders(inputs)
+    paths = folders or resolve_bag_paths([str(p) for p in inputs])
+    extract_options(cfg).validate()
+    return list(paths), bool(folders)
+
+
+def open_pairs(paths: list[Path], folders: bool, cfg: dict[str, Any], progress: bool, rebuild_cache: bool):
+    """(pair source, cache reused, extraction seconds): folders' pairs as they are, bags' through
+    the pair cache (extracted now unless a complete cache of the same bag and settings exists)."""
+    if folders:
+        from cot_stereo_ros.datasets.folder_pairs import FolderPairs
+
+        return FolderPairs(paths), False, 0.0
+    from cot_stereo_ros.bags.cache import build_cache
+
+    t0 = time.monotonic()
+    cache, reused = build_cache(paths, extract_options(cfg), cfg["cache"], log=log.info, progress=progress,
+                                rebuild=rebuild_cache)
+    return cache, reused, time.monotonic() - t0
+
+
+def evaluate(checkpoint: Path, pairs, indices: Sequence[int], figure_pairs: int, device: str = "cpu"):
+    """The held-out photometric check (:mod:`.check`) of a checkpoint, through the engine (the
+    one way to infer), keeping the maps of the figure pairs."""
+    from cot_stereo_ros.adaptation.check import score, score_pairs_of
+    from cot_stereo_ros.engine import StereoEngine
+
+    engine = StereoEngine(checkpoint=str(checkpoint), device=device if device != "auto" else "cpu", occlusion="lrcheck")
+    return score(engine, score_pairs_of(pairs, indices), keep_maps=figure_pairs)
+
+
+def starting_checkpoint(init: Path | None, tcfg: dict[str, Any], out: Path) -> Path:
+    """The checkpoint of the "before": ``init``, or for a scratch run network A as the trainer will
+    build it (written to ``OUT/init_scratch.pt``)."""
+    if init is not None:
+        return init
+    import torch
+
+    from cot_stereo_ros.models import build_model, save_checkpoint
+
+    torch.manual_seed(int(tcfg.get("seed", 0)))
+    model = build_model(tcfg["model"]["name"], **(tcfg["model"].get("options") or {}))
+    path = out / "init_scratch.pt"
+    save_checkpoint(path, model, provenance={"source": "train_from_bag --init scratch"})
+    return path
+
+
+def fit_crop(tcfg: dict[str, Any], pairs, indices: Sequence[int]) -> None:
+    """A folder's pairs may differ in size: shrink the training crop to the smallest of them (a
+    multiple of 16), so every batch has one size."""
+    crop = tcfg["data"]["crop"]
+    if not crop or not indices:
+        return
+    sizes = [pairs.load(i)[0].shape[:2] for i in indices]
+    h, w = min(s[0] for s in sizes), min(s[1] for s in sizes)
+    fit = [max(16, min(int(crop[0]), h) // 16 * 16), max(16, min(int(crop[1]), w) // 16 * 16)]
+    if fit != [int(crop[0]), int(crop[1])]:
+        log.info(f"crop: {fit[0]}x{fit[1]} instead of {crop[0]}x{crop[1]}: the smallest pair of the folder is {w}x{h}")
+        tcfg["data"]["crop"] = fit
+
+
+def proxy_dataset(train_set, tcfg: dict[str, Any], init: Path | None, progress: bool):
+    """``train_set`` with its SGBM proxy labels computed now (``coteach.proxy``); the agreement test,
+    when on, compares with the starting network."""
+    from cot_stereo_ros.proxy import labelled
+
+    ds = labelled(train_set, tcfg.get("proxy"), init)
+    info = ds.precompute(progress)
+    log.info(f"proxy labels: {info['pairs']} pairs, {100 * info['labelled_fraction']:.0f} % of pixels labelled by "
+             f"confident SGBM matches ({fmt_time(info['seconds'])})")
+    return ds
+
+
+def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path | None, out: Path,
+               budget: float | None) -> int:
+    """The number of optimiser steps: given, or (``auto``) what fits in the time budget.
+
+    ``auto`` runs the real co-teaching step 3 times (a throw-away run in ``OUT/calibration``),
+    takes the time of the steps after the first (warm-up), and fits the rest of the budget.
+    """
+    from cot_stereo_ros.training.trainer import train
+
+    lo, hi = int(cfg["min_steps"]), int(cfg["max_steps"])  # config/train_from_bag.yaml always supplies both
+    spec = cfg.get("steps", "auto")
+    if spec not in (None, "auto"):
+        try:
+            steps = int(spec)
+        except (TypeError, ValueError):
+            raise AdaptError(f"steps must be a positive integer or 'auto', got {spec!r}") from None
+        if steps < 1:
+            raise AdaptError(f"steps must be >= 1, got {steps}")
+        return steps
+    if budget is None:
+        raise AdaptError("steps: auto needs a time budget (--time-budget SECONDS), or give --steps N")
+    c = copy.deepcopy(tcfg)
+    c["schedule"]["steps"] = 3
+    c["budget"] = {"time_s": None, "steps": 3}
+    c["log"].update({"every": 1, "progress": False, "tensorboard": False, "val_at_start": False})
+    c["checkpoint"]["every"] = 10**9
+    t0 = time.monotonic()
+    calib = out / "calibration"
+    try:
+        res = train(c, train_set, None, init=init, out_dir=calib)
+    finally:
+        shutil.rmtree(calib, ignore_errors=True)
+    spent = time.monotonic() - t0
+    times = [float(h["step_s"]) for h in res.history if "step_s" in h]
+    per_step = float(np.median(times[1:] if len(times) > 1 else times)) if times else spent / 3
+    left = max(budget - spent, 0.0)
+    steps = int(min(max(math.floor(0.95 * left / max(per_step, 1e-6)), lo), hi))
+    log.info(f"calibration: {per_step:.2f} s per step on this machine ({fmt_time(spent)} for 3 steps): "
+             f"{steps} steps fit in the {fmt_time(budget)} budget, about {fmt_time(steps * per_step)} of training")
+    return steps
+
+
+def interrupted_run(train_dir: Path, resume: bool, restart: bool) -> int | None:
+    """The total steps of an unfinished run in ``train_dir`` to resume (killed, Ctrl-C, budget), or
+    None to start fresh: a finished run, no run, or ``restart``. ``resume`` insists on one."""
+    from cot_stereo_ros.training.trainer import load_state
+
+    path = train_dir / "state.pt"
+    if restart or not path.is_file():
+        if resume:
+            raise AdaptError(f"--resume: {path}: no earlier run to resume")
+        return None
+    saved = load_state(path)
+    step, total = int(saved["step"]), int(saved["total_steps"])
+    if step >= total:
+        if resume:
+            raise AdaptError(f"--resume: the run in {train_dir} is complete ({step} of {total} steps)")
+        return None
+    log.info(f"resuming the unfinished run in {train_dir} at step {step} of {total} (--restart to start over)")
+    return total
+
+
+def write_output(adapted: Path, start: Path, trained: Path, verdict: str, keep_worse: bool) -> bool:
+    """The safety rule: ``adapted`` gets the trained weights, or the starting ones when the check
+    found the trained ones worse (unless ``keep_worse``); True when the starting weights were kept."""
+    from cot_stereo_ros.fileio import atomic_write
+
+    keep_start = verdict == "worse" and not keep_worse
+    with atomic_write(adapted) as f:
+        f.write(Path(start if keep_start else trained).read_bytes())
+    return keep_start
+
+
+# ------------------------------------------------------------------------------------- the workflow
+def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | None = None, *,
+          resume: bool = False, restart: bool = False, keep_worse: bool = False, rebuild_cache: bool = False,
+          progress: bool = False) -> Adaptation:
+    """Adapt the network to the pairs of ``inputs`` with the settings ``cfg``; see the module docstring."""
+    from cot_stereo_ros.adaptation.check import verdict as check_verdict
+    from cot_stereo_ros.bags.dataset import BagPairDataset, split_indices
+    from cot_stereo_ros.fileio import remove_stale_temporaries
+    from cot_stereo_ros.training.trainer import train
+
+    t_start = time.monotonic()
+    paths, folders = input_paths(inputs, cfg)
+    tcfg = trainer_config(cfg)
+    init = resolve_init(cfg["init"])
+    out = Path(out) if out else Path("runs") / "train_from_bag" / paths[0].stem
+    log.info(f"train_from_bag: {', '.join(map(str, paths))} -> {out}")
+    log.info(f"init: {init if init else 'scratch (random weights)'}")
+    pairs, reused, t_extract = open_pairs(paths, folders, cfg, progress, rebuild_cache)
+    train_idx, val_idx = split_indices(len(pairs), float(cfg["val_fraction"]))
+    batch = int(tcfg["data"]["batch_size"])
+    if len(train_idx) < batch:
+        raise AdaptError(f"only {len(train_idx)} training pairs after selection (batch size {batch}): record a longer "
+                         "drive, or lower --rate / --min-change / --batch-size")
+    log.info(f"pairs: {len(pairs)} ({len(train_idx)} for training, {len(val_idx)} held out: "
+             f"{'the last pairs of the folder' if folders else 'the end of the drive'}); "
+             f"size {pairs.info.get('image_size')}; extraction {'reused' if reused else fmt_time(t_extract)}")
+
+    out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out)
+    start = starting_checkpoint(init, tcfg, out)
+    rep = cfg["report"]
+    eval_idx = val_idx[: int(rep["eval_pairs"])]
+    device = str(tcfg.get("device", "auto"))
+    before = evaluate(start, pairs, eval_idx, int(rep["figure_pairs"]), device) if eval_idx else None
+
+    if folders:
+        fit_crop(tcfg, pairs, train_idx)
+    train_set = BagPairDataset(pairs, train_idx)
+    if float(tcfg["coteach"].get("proxy") or 0) > 0:  # label once, before the step timing and the run
+        train_set = proxy_dataset(train_set, tcfg, init, progress)
+    budget = float(cfg["time_budget_s"]) if cfg.get("time_budget_s") else None
+    resumed = interrupted_run(out / "train", resume, restart)
+    steps = resumed if resumed else plan_steps(cfg, tcfg, train_set, init, out, budget)
+    tcfg["schedule"]["steps"] = steps
+    tcfg["budget"]["time_s"] = budget
+    crop = tcfg["data"]["crop"]
+    log.info(f"training: {steps} steps of {batch} pairs{f' (crop {crop[0]}x{crop[1]})' if crop else ''}, "
+             f"{tcfg['model']['name']} backbone, at most {fmt_time(budget) if budget else 'unlimited time'} (--time-budget)")
+    t1 = time.monotonic()
+    try:
+        result = train(tcfg, train_set, None, init=init, out_dir=out / "train", resume=bool(resumed))
+    except ValueError as exc:
+        if resumed:
+            raise AdaptError(f"cannot resume the run in {out / 'train'}: {exc} (--restart to start over)") from None
+        raise
+    t_train = time.monotonic() - t1
+    after = evaluate(result.checkpoint, pairs, eval_idx, int(rep["figure_pairs"]), device) if eval_idx else None
+
+    tolerance = float((cfg.get("safety") or {}).get("tolerance", 0.0))
+    verdict = check_verdict(before, after, tolerance)
+    adapted = out / "adapted.pt"
+    kept_start = write_output(adapted, start, result.checkpoint, verdict, keep_worse)
+    if verdict == "worse":
+        kept = (f"{adapted} holds the adapted weights anyway (--keep-worse)" if keep_worse else
+                f"{adapted} holds the STARTING weights; the adapted ones stay in {result.checkpoint} "
+                "(--keep-worse to write them)")
+        log.warning(f"WARNING: the adapted network is worse on the held-out pairs (photometric error "
+                    f"{before.l1_in_view:.3f} -> {after.l1_in_view:.3f}, tolerance {100 * tolerance:g} %): {kept}")
+    elif verdict == "unchecked":
+        log.info("note: no held-out pairs, so the adapted network was not checked against the starting weights")
+    times = {"extract": t_extract, "train": t_train, "total": time.monotonic() - t_start}
+    return Adaptation(paths, out, pairs, reused, list(train_idx), list(val_idx), list(eval_idx), init, before,
+                      after, result, verdict, tolerance, kept_start, adapted, bool(resumed), times)
