@@ -39,6 +39,26 @@ scene:
   clutter: [2, 8]            # billboards and boxes on the sidewalks
   floating: [0, 4]           # randomly posed textured planes in the air (Scene Flow style)
   lane_markings_prob: 0.8
+shapes:               # the street world's object shapes (metres; angles in radians; [lo, hi] drawn per object)
+  lane_width: [2.8, 3.6]
+  marking_period: [6.0, 12.0]      # dashed lane markings: period and duty cycle
+  marking_duty: [0.3, 0.6]
+  building_spacing: [0.0, 2.0]     # gap between neighbouring buildings
+  cross_building: {near: 0.45, width: [10.0, 40.0], depth: 10.0, beyond_road: 15.0, yaw: [-0.3, 0.3]}  # near: x far
+  yaw: [0.0, 1.5]                  # poles, trunks, crates
+  car: {width: [1.6, 2.0], length: [3.8, 5.0], clearance: [0.15, 0.3], body_height: [0.6, 0.9],
+        cabin_height: [0.4, 0.6], cabin_offset: [-0.5, 0.2], cabin_length: [0.45, 0.6],   # cabin_length: x car length
+        lane_jitter: [-0.4, 0.4], lane_yaw: [-0.08, 0.08], parked_inset: [1.0, 1.3], parked_yaw: [-0.15, 0.15]}
+  pole: {kerb_gap: 0.3, thickness: [0.06, 0.3], height: [2.5, 9.0]}
+  sign: {width: [0.4, 1.4], height: [0.4, 1.2], raise: [0.0, 1.0], yaw: [-0.5, 0.5]}
+  tree: {kerb_gap: 0.5, beyond_sidewalk: 3.0, trunk: [0.15, 0.5], trunk_height: [2.0, 4.0], crown_width: [2.0, 6.0],
+         crown_height: [2.0, 5.0], crown_yaw: [[-0.6, 0.6], [0.9, 2.2]]}   # two crossed crown planes
+  fence: {length: [4.0, 30.0], height: [0.8, 2.0], spacing: [0.12, 0.4], bar: [0.025, 0.07], rail: [0.03, 0.08]}
+  wire: {height: [5.0, 9.0], thickness: [0.015, 0.05], sag: [-0.05, 0.05], slant: [-0.3, 0.3]}   # sag, slant: slopes
+  clutter: {kerb_gap: 0.3, beyond_sidewalk: 2.0, box_prob: 0.5, box: [0.4, 1.5], billboard_width: [1.0, 4.0],
+            billboard_height: [0.8, 3.0], raise: [0.0, 1.5], billboard_yaw: [-0.8, 0.8]}
+  floating: {max_depth: 35.0, size: [0.4, 3.0], across: [-0.35, 0.35], up: [-0.3, 0.1]}   # across, up: x depth
+  backdrop_height: [0.03, 0.12]    # hills / tree line, x its distance
 family: street        # street (the driving world) | objects (Scene Flow-like: random objects at random poses)
 objects:              # the objects family (FlyingThings3D-like): every object a closed set of planes
   count: [20, 50]            # objects per scene
@@ -50,6 +70,12 @@ objects:              # the objects family (FlyingThings3D-like): every object a
   kinds: {box: 0.35, plane: 0.25, prism: 0.25, rod: 0.15}   # rod: a thin long box; prism: an 8-sided cylinder
   rod_thickness: [0.003, 0.015]  # fraction of depth
   flat_prob: 0.25            # an object gets a flat, low-texture material
+  floor_depth: [1.0, 3.0]    # the floor plane this far below the cameras
+  box_sides: [0.3, 1.0]      # each side, x the object's extent
+  rod_length: [1.5, 4.0]     # x the extent
+  prism_radius: [0.2, 0.5]   # x the extent
+  prism_height: [0.4, 1.2]
+  plane_sides: [0.4, 1.5]
 domain: default       # which entry of `domains` is merged over the settings below
 domains:
   default: {}

@@ -221,7 +221,7 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
     """A street scene (surfaces in world coordinates; the left camera starts at the origin looking
     along +z, x right, y down) and the camera height. ``length``: extra road for a drive."""
     bank = bank or texture_bank(int(cfg["texture_size"]))
-    sc, cam = cfg["scene"], cfg["camera"]
+    sc, cam, sh = cfg["scene"], cfg["camera"], cfg["shapes"]
     b = _Builder(rng, cfg, bank)
     h = _uni(rng, cam["height"])
     f_full = float(cfg["rig"]["f"])
@@ -238,12 +238,12 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
     X, Y, Z = np.eye(3)
 
     # road with lane markings, curbs, sidewalks, verge
-    lane_w = _uni(rng, [2.8, 3.6])
+    lane_w = _uni(rng, sh["lane_width"])
     n_lanes = max(1, int(2 * rh // lane_w))
     lanes = tuple(float(rh - n_lanes * lane_w / 2 + i * lane_w) for i in range(1, n_lanes))
     marked = rng.random() < float(sc["lane_markings_prob"])
-    road_params = {"rh": rh, "lanes": lanes if marked else (), "edges": marked, "period": _uni(rng, [6.0, 12.0]),
-                   "duty": _uni(rng, [0.3, 0.6]), "shadows": [], "u0": -rh, "v0": z0}
+    road_params = {"rh": rh, "lanes": lanes if marked else (), "edges": marked, "period": _uni(rng, sh["marking_period"]),
+                   "duty": _uni(rng, sh["marking_duty"]), "shadows": [], "u0": -rh, "v0": z0}
     b.add([-rh, ground_y, z0], X, Z, (2 * rh, D - z0), up, "road", decal="road", decal_params=road_params)
     horiz = math.hypot(b.sun[0], b.sun[2])
     sun_tan = max(-b.sun[1] / max(horiz, 1e-6), 0.15)
@@ -269,22 +269,24 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
             xf = s * (rh + sw + _uni(rng, sc["building_setback"]))
             b.box([xf + s * depth / 2, walk_y, z + L / 2], (depth, _uni(rng, sc["building_height"]), L), 0.0,
                   "building", top=False)
-            z += L + _uni(rng, [0.0, 2.0])
+            z += L + _uni(rng, sh["building_spacing"])
     for _ in range(_int(rng, sc["cross_buildings"])):
-        zc = _uni(rng, [0.45 * far, far])
-        wdt = _uni(rng, [10.0, 40.0])
-        b.box([_uni(rng, [-rh - 15, rh + 15]), walk_y, zc + 5], (wdt, _uni(rng, sc["building_height"]), 10.0),
-              _uni(rng, [-0.3, 0.3]), "building", top=False)
+        cb = sh["cross_building"]
+        zc = _uni(rng, [float(cb["near"]) * far, far])
+        wdt = _uni(rng, cb["width"])
+        d, side = float(cb["depth"]), float(cb["beyond_road"])
+        b.box([_uni(rng, [-rh - side, rh + side]), walk_y, zc + d / 2], (wdt, _uni(rng, sc["building_height"]), d),
+              _uni(rng, cb["yaw"]), "building", top=False)
 
     def car(x: float, z: float, yaw: float, speed: float = 0.0) -> None:
-        w, l = _uni(rng, [1.6, 2.0]), _uni(rng, [3.8, 5.0])
-        clear, hb, hc = _uni(rng, [0.15, 0.3]), _uni(rng, [0.6, 0.9]), _uni(rng, [0.4, 0.6])
+        w, l = _uni(rng, sh["car"]["width"]), _uni(rng, sh["car"]["length"])
+        clear, hb, hc = (_uni(rng, sh["car"][k]) for k in ("clearance", "body_height", "cabin_height"))
         R = _rot_y(yaw)
         vel = R @ np.array([0, 0, speed])
         paint = b.material("vehicle")
         b.box([x, ground_y - clear, z], (w, hb, l), yaw, "vehicle", paint, vel)
-        off = R @ np.array([0, 0, _uni(rng, [-0.5, 0.2])])
-        b.box([x + off[0], ground_y - clear - hb, z + off[2]], (w * 0.92, hc, l * _uni(rng, [0.45, 0.6])), yaw,
+        off = R @ np.array([0, 0, _uni(rng, sh["car"]["cabin_offset"])])
+        b.box([x + off[0], ground_y - clear - hb, z + off[2]], (w * 0.92, hc, l * _uni(rng, sh["car"]["cabin_length"])), yaw,
               "glass", velocity=vel)
         for a in (-0.32, 0.32):  # axles with tyres
             o = R @ np.array([0, 0, a * l])
@@ -296,12 +298,12 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
 
     lane_x = [lane_w * (i + 0.5 - n_lanes / 2) for i in range(n_lanes)] or [0.0]  # centred, as the markings
     for _ in range(_int(rng, sc["cars"])):
-        x = float(rng.choice(lane_x)) + _uni(rng, [-0.4, 0.4])
-        car(x, _loguni(rng, z_min + 2.6, 0.6 * far), _uni(rng, [-0.08, 0.08]), _uni(rng, cfg["drive"]["car_speed"]))
+        x = float(rng.choice(lane_x)) + _uni(rng, sh["car"]["lane_jitter"])
+        car(x, _loguni(rng, z_min + 2.6, 0.6 * far), _uni(rng, sh["car"]["lane_yaw"]), _uni(rng, cfg["drive"]["car_speed"]))
     for _ in range(_int(rng, sc["parked_cars"])):
         s = float(rng.choice([-1.0, 1.0]))
-        x = s * (rh - _uni(rng, [1.0, 1.3]))
-        car(x, _loguni(rng, z_min + 4.0, 0.7 * far), _uni(rng, [-0.15, 0.15]))
+        x = s * (rh - _uni(rng, sh["car"]["parked_inset"]))
+        car(x, _loguni(rng, z_min + 4.0, 0.7 * far), _uni(rng, sh["car"]["parked_yaw"]))
 
     def place_z(lo: float = 0.0) -> float:  # log-uniform depth: near objects as often as far ones
         return _loguni(rng, max(z_min + 1.0, lo), 0.8 * far)
@@ -309,60 +311,66 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
     # poles with signs, trees, fences, wires: thin structures at many depths
     for _ in range(_int(rng, sc["poles"])):
         s = float(rng.choice([-1.0, 1.0]))
-        x, z = s * (rh + _uni(rng, [0.3, sw])), place_z(3.0)
-        t = _uni(rng, [0.06, 0.3])
-        ht = _uni(rng, [2.5, 9.0])
-        b.box([x, walk_y, z], (t, ht, t), _uni(rng, [0, 1.5]), "pole")
+        x, z = s * (rh + _uni(rng, [sh["pole"]["kerb_gap"], sw])), place_z(3.0)
+        t = _uni(rng, sh["pole"]["thickness"])
+        ht = _uni(rng, sh["pole"]["height"])
+        b.box([x, walk_y, z], (t, ht, t), _uni(rng, sh["yaw"]), "pole")
         if rng.random() < float(sc["signs_prob"]):
-            sw_, sh_ = _uni(rng, [0.4, 1.4]), _uni(rng, [0.4, 1.2])
-            b.quad_facing([x - s * sw_ / 2, walk_y - ht + sh_ / 2 + _uni(rng, [0, 1.0]), z - t], sw_, sh_,
-                          _uni(rng, [-0.5, 0.5]), "sign", shape=str(rng.choice(["rect", "ellipse"])))
+            sg = sh["sign"]
+            sw_, sh_ = _uni(rng, sg["width"]), _uni(rng, sg["height"])
+            b.quad_facing([x - s * sw_ / 2, walk_y - ht + sh_ / 2 + _uni(rng, sg["raise"]), z - t], sw_, sh_,
+                          _uni(rng, sg["yaw"]), "sign", shape=str(rng.choice(["rect", "ellipse"])))
     for _ in range(_int(rng, sc["trees"])):
         s = float(rng.choice([-1.0, 1.0]))
-        x, z = s * (rh + _uni(rng, [0.5, sw + 3.0])), place_z(4.0)
-        tr = _uni(rng, [0.15, 0.5])
-        ht = _uni(rng, [2.0, 4.0])
-        b.box([x, walk_y, z], (tr, ht, tr), _uni(rng, [0, 1.5]), "bark")
-        cw, ch = _uni(rng, [2.0, 6.0]), _uni(rng, [2.0, 5.0])
+        tc = sh["tree"]
+        x, z = s * (rh + _uni(rng, [tc["kerb_gap"], sw + tc["beyond_sidewalk"]])), place_z(4.0)
+        tr = _uni(rng, tc["trunk"])
+        ht = _uni(rng, tc["trunk_height"])
+        b.box([x, walk_y, z], (tr, ht, tr), _uni(rng, sh["yaw"]), "bark")
+        cw, ch = _uni(rng, tc["crown_width"]), _uni(rng, tc["crown_height"])
         leaves = b.material("vegetation")
-        for yaw in (_uni(rng, [-0.6, 0.6]), _uni(rng, [0.9, 2.2])):
+        for yaw in (_uni(rng, tc["crown_yaw"][0]), _uni(rng, tc["crown_yaw"][1])):
             params = tuple(float(p) for _ in range(4) for p in (rng.uniform(0.05, 0.25), rng.uniform(-6, 6),
                                                                 rng.uniform(-6, 6), rng.uniform(0, 2 * math.pi)))
             b.quad_facing([x, walk_y - ht - ch / 2 + 0.5, z], cw, ch, yaw, "vegetation", leaves, shape="blob",
                           shape_params=params)
     for _ in range(_int(rng, sc["fences"])):
         s = float(rng.choice([-1.0, 1.0]))
-        x, z, L = s * (rh + sw - 0.05), place_z(), _uni(rng, [4.0, 30.0])
-        ht = _uni(rng, [0.8, 2.0])
+        fc = sh["fence"]
+        x, z, L = s * (rh + sw - 0.05), place_z(), _uni(rng, fc["length"])
+        ht = _uni(rng, fc["height"])
         b.add([x, walk_y - ht, z], Z, Y, (L, ht), [-s, 0, 0], "pole", shape="fence",
-              shape_params=(_uni(rng, [0.12, 0.4]), _uni(rng, [0.025, 0.07]), _uni(rng, [0.03, 0.08])))
+              shape_params=(_uni(rng, fc["spacing"]), _uni(rng, fc["bar"]), _uni(rng, fc["rail"])))
     for _ in range(_int(rng, sc["wires"])):
-        z, ht, th = place_z(8.0), _uni(rng, [5.0, 9.0]), _uni(rng, [0.015, 0.05])
-        U = _unit([1.0, _uni(rng, [-0.05, 0.05]), _uni(rng, [-0.3, 0.3])])
+        z, ht, th = place_z(8.0), _uni(rng, sh["wire"]["height"]), _uni(rng, sh["wire"]["thickness"])
+        U = _unit([1.0, _uni(rng, sh["wire"]["sag"]), _uni(rng, sh["wire"]["slant"])])
         Vw = _unit(Y - (Y @ U) * U)
         b.add([-40.0, ground_y - ht, z], U, Vw, (80.0, th), -Z, "pole")
 
     # clutter on the sidewalks (billboards, crates) and randomly posed planes in the air
     for _ in range(_int(rng, sc["clutter"])):
         s = float(rng.choice([-1.0, 1.0]))
-        x, z = s * (rh + _uni(rng, [0.3, sw + 2.0])), place_z(3.0)
-        if rng.random() < 0.5:
-            b.box([x, walk_y, z], (_uni(rng, [0.4, 1.5]), _uni(rng, [0.4, 1.5]), _uni(rng, [0.4, 1.5])),
-                  _uni(rng, [0, 1.5]), "clutter")
+        cl = sh["clutter"]
+        x, z = s * (rh + _uni(rng, [cl["kerb_gap"], sw + cl["beyond_sidewalk"]])), place_z(3.0)
+        if rng.random() < float(cl["box_prob"]):
+            b.box([x, walk_y, z], (_uni(rng, cl["box"]), _uni(rng, cl["box"]), _uni(rng, cl["box"])),
+                  _uni(rng, sh["yaw"]), "clutter")
         else:
-            wq, hq = _uni(rng, [1.0, 4.0]), _uni(rng, [0.8, 3.0])
-            b.quad_facing([x, walk_y - hq / 2 - _uni(rng, [0, 1.5]), z], wq, hq, _uni(rng, [-0.8, 0.8]), "clutter")
+            wq, hq = _uni(rng, cl["billboard_width"]), _uni(rng, cl["billboard_height"])
+            b.quad_facing([x, walk_y - hq / 2 - _uni(rng, cl["raise"]), z], wq, hq, _uni(rng, cl["billboard_yaw"]),
+                          "clutter")
     for _ in range(_int(rng, sc["floating"])):
-        z = _loguni(rng, z_min + 1.5, 35.0)
-        c = np.array([_uni(rng, [-0.35, 0.35]) * z, _uni(rng, [-0.3, 0.1]) * z + 0.5 * h, z])
+        z = _loguni(rng, z_min + 1.5, float(sh["floating"]["max_depth"]))
+        fl = sh["floating"]
+        c = np.array([_uni(rng, fl["across"]) * z, _uni(rng, fl["up"]) * z + 0.5 * h, z])
         n = _unit([rng.normal(0, 0.5), rng.normal(0, 0.4), -1.0])
         U = _unit(np.cross(n, rng.normal(size=3)))
         V = np.cross(n, U)
-        wq, hq = _uni(rng, [0.4, 3.0]), _uni(rng, [0.4, 3.0])
+        wq, hq = _uni(rng, sh["floating"]["size"]), _uni(rng, sh["floating"]["size"])
         b.add(c - U * wq / 2 - V * hq / 2, U, V, (wq, hq), n, "floating", shape=str(rng.choice(["rect", "ellipse"])))
 
     # far backdrop: hills / tree line up to the horizon (its bottom edge meets the ground plane)
-    hmax = _uni(rng, [0.03, 0.12]) * D
+    hmax = _uni(rng, sh["backdrop_height"]) * D
     ridge = [hmax * _uni(rng, [0.4, 0.7])]
     for k in range(4):
         ridge += [hmax * _uni(rng, [0.05, 0.2]) / (k + 1), _uni(rng, [0.5, 2.0]) * (k + 1) * 6 / D, _uni(rng, [0, 6.3])]
@@ -437,7 +445,7 @@ def build_objects_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: S
     b.add(np.array([0.0, 0.0, D]) - U * half_w * 1.3 - V * half_h * 1.3, U, V, (2.6 * half_w, 2.6 * half_h), n,
           "building", wall_mat)
     if rng.random() < float(oc["floor_prob"]):
-        y = _uni(rng, [1.0, 3.0])
+        y = _uni(rng, oc["floor_depth"])
         b.add([-3 * half_w, y, 0.5], [1.0, 0, 0], [0, 0, 1.0], (6 * half_w, D * 1.5), [0, -1.0, 0], "road")
     kinds = list(oc["kinds"])
     probs = np.asarray([float(oc["kinds"][k]) for k in kinds])
@@ -453,23 +461,23 @@ def build_objects_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: S
         ext = z * _uni(rng, oc["size"])
         R = _random_rotation(rng)
         if kind == "box":
-            size = ext * rng.uniform(0.3, 1.0, 3)
+            size = ext * rng.uniform(*oc["box_sides"], 3)
             centre[2] = max(centre[2], z_min + np.linalg.norm(size) / 2)
             _cuboid(b, centre, R, size, cls, mat)
         elif kind == "rod":
             t = z * _uni(rng, oc["rod_thickness"])
-            size = (t, t, ext * rng.uniform(1.5, 4.0))
+            size = (t, t, ext * rng.uniform(*oc["rod_length"]))
             centre[2] = max(centre[2], z_min + size[2] / 2)
             _cuboid(b, centre, R, size, cls, mat)
         elif kind == "prism":
-            r, hgt = ext * rng.uniform(0.2, 0.5), ext * rng.uniform(0.4, 1.2)
+            r, hgt = ext * rng.uniform(*oc["prism_radius"]), ext * rng.uniform(*oc["prism_height"])
             centre[2] = max(centre[2], z_min + math.hypot(r, hgt / 2))
             _prism(b, centre, R, r, hgt, cls, mat)
         else:  # a slanted plane, its lit side towards the cameras
             nrm = _unit([rng.normal(0, 0.6), rng.normal(0, 0.6), -1.0])
             Up = _unit(np.cross(nrm, rng.normal(size=3)))
             Vp = np.cross(nrm, Up)
-            wq, hq = ext * rng.uniform(0.4, 1.5), ext * rng.uniform(0.4, 1.5)
+            wq, hq = ext * rng.uniform(*oc["plane_sides"]), ext * rng.uniform(*oc["plane_sides"])
             centre[2] = max(centre[2], z_min + math.hypot(wq, hq) / 2)
             b.add(centre - Up * wq / 2 - Vp * hq / 2, Up, Vp, (wq, hq), nrm, cls, mat,
                   shape=str(rng.choice(["rect", "ellipse"])))
