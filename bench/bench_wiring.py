@@ -4,7 +4,7 @@ The test suite runs this for the fast backbone (test/test_models.py); LEAStereo'
 too slow for the suite's time budget on a 2-core CPU, so it runs here:
 
     .venv/bin/python bench/bench_wiring.py --backbone leastereo --iters 1200 --clip 1.0
-        # (without --clip LEAStereo stays on a position-pattern plateau; docs/BENCHMARKS.md)
+        # (without --clip LEAStereo stays on a position-pattern plateau; docs/EXPERIMENTS.md)
 
 Prints the held-out EPE every 25 iterations; exit status 0 when the final EPE < 1 px.
 """

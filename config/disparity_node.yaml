@@ -42,7 +42,7 @@ disparity_node:
       enabled: false          # adapt the network to these cameras while running (runtime; needs backend torch)
       max_share: 0.3          # largest share of wall-clock time the learner may take (runtime)
       every_n_frames: 5       # offer every n-th published frame to the learner's pair memory (runtime)
-      lr: 2.0e-5              # learning rate (runtime); 1e-4, the offline rate without its decay, drifted (docs/BENCHMARKS.md)
+      lr: 2.0e-5              # learning rate (runtime); 1e-4, the offline rate without its decay, drifted (docs/EXPERIMENTS.md)
       save_path: ""           # write the weights in use here (checkpoint format) every save_every_s and at
                               # shutdown; start the next run from them with checkpoint:=<path>; "" = not saved
       save_every_s: 300.0     # (runtime)

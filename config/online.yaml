@@ -22,10 +22,10 @@ check:
   max_failures: 5       # this many refused candidates in a row pause adaptation (adapt.reset or re-enabling resumes)
 seed: 0
 gil_switch_interval_s: 0.0005  # the process's thread switch interval while learning (Python's default 5 ms
-                               # lets the callbacks' Python stall each step; docs/BENCHMARKS.md)
+                               # lets the callbacks' Python stall each step; docs/EXPERIMENTS.md)
 train:                  # overrides of train_from_bag's recipe for the online step
   coteach:              # one network on confident SGBM matches alone: in equal time it gained as much as
-    mode: single        # co-teaching on the real drive with half the compute per step (docs/BENCHMARKS.md,
+    mode: single        # co-teaching on the real drive with half the compute per step (docs/EXPERIMENTS.md,
     photometric: false  # "Adaptation on real images": proxy only 7.06 -> 5.92 KITTI D1 in 5 min, co-teaching
     l3: 0.0             # + proxy 6.27); no right-view pass and no prior network per step
   optim:

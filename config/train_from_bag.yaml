@@ -35,7 +35,7 @@ max_steps: 3000         # a cap on what --time-budget allows; 15 min on 2 cores 
                         # (docs/BENCHMARKS.md, "Adaptation on real images"); with --init scratch give --steps N
 train:                  # overrides of config/train.yaml (schedule.steps / budget.time_s come from above)
   coteach:              # co-teaching of A and B (swap, dynamic threshold) on L_ph: chosen by experiment, see
-    smoothness: false   # docs/BENCHMARKS.md "Adaptation": from pretrained weights L_sm and L_da (above all
+    smoothness: false   # docs/EXPERIMENTS.md "Adaptation": from pretrained weights L_sm and L_da (above all
     augmentation: false # its noise patches) raised D1; L_ph alone (Table 1 row d) did least harm, and with
     occlusion: union    # the union occlusion mask (range map or left-right check) and a weight average it
     l3: 0.1             # lowered D1 on held-out shifted scenes; the occluded-pixel prior (best of 0.1 / 1.0)
@@ -45,7 +45,7 @@ train:                  # overrides of config/train.yaml (schedule.steps / budge
                         # 2012 7.06 -> 5.68 % in 15 min, co-teaching on L_ph alone 7.3 -> 6.7 in 17 min)
   optim:
     lr: 1.0e-4          # the paper's rate
-    lr_final_ratio: 0.01  # decay to 1 %: best of 1.0 / 0.1 / 0.01 on the shifted drive (docs/BENCHMARKS.md)
+    lr_final_ratio: 0.01  # decay to 1 %: best of 1.0 / 0.1 / 0.01 on the shifted drive (docs/EXPERIMENTS.md)
     ema: 0.98           # save the moving average of the weights (damps small-batch noise)
   data:
     batch_size: 2

@@ -36,7 +36,7 @@ from .models import StereoModel
 from .occlusion import estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
 from .onnx_export import ONNX_OPSET, export_onnx, model_and_meta  # noqa: F401  (export_onnx: public API here too)
 
-LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/BENCHMARKS.md)
+LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/EXPERIMENTS.md)
 
 
 @dataclasses.dataclass
@@ -187,16 +187,16 @@ class StereoEngine:
     ``device``: "cpu" | "cuda" | "cuda:N" | "auto" (torch backend).
     ``precision`` (torch backend): "auto" (fp16 autocast on CUDA, float32 on the CPU), "fp32",
     "bf16" (autocast: convolutions in bfloat16; on CPUs with native bf16 (AVX512-BF16/AMX)
-    1.1-1.3x faster at the same accuracy, docs/BENCHMARKS.md) or "fp16" (CUDA only). The disparity
+    1.1-1.3x faster at the same accuracy, docs/EXPERIMENTS.md) or "fp16" (CUDA only). The disparity
     arithmetic (soft-argmin, warps, upsampling) stays float32 in every mode.
     ``threads``: CPU threads (torch: ``torch.set_num_threads``, process-wide; ORT: intra-op).
     On a shared, overloaded CPU set ``OMP_WAIT_POLICY=PASSIVE`` before starting Python: idle
     worker threads then sleep instead of spinning (measured 5-10x faster there; see
-    docs/BENCHMARKS.md), for torch's OpenMP and, by this engine, for ONNX Runtime too.
+    docs/EXPERIMENTS.md), for torch's OpenMP and, by this engine, for ONNX Runtime too.
     ``scale`` in (0, 1]: run on images resized by ``scale`` (disparity values are multiplied by the
     width ratio and the maps resized back). ``occlusion``: "range" | "lrcheck" | "union" | "none".
     ``fill_inconsistent``: replace the disparity of pixels that fail the left-right check by their
-    background row neighbour (needs the right-view pass on every call; see docs/BENCHMARKS.md).
+    background row neighbour (needs the right-view pass on every call; see docs/EXPERIMENTS.md).
     ``lr_blend`` in [0, 1] (with ``fill_inconsistent``): where the check passes, the disparity is
     ``(1 - lr_blend) d_L + lr_blend d_R(x - d_L)``; 0 keeps the left view's estimate.
     """

@@ -10,7 +10,7 @@ passed at start-up, a CLI flag) overrides the profile's value:
 | ``realtime`` | auto | fastest | false | none |
 
 - *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
-  1.1-1.3x faster at the same accuracy, docs/BENCHMARKS.md), fp32 otherwise.
+  1.1-1.3x faster at the same accuracy, docs/EXPERIMENTS.md), fp32 otherwise.
 - *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which the network's one-view
   pass takes no longer than OpenCV SGBM on the same frame, measured once on the first frame
   (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.

@@ -2,7 +2,7 @@
 
 The domain the shipped weights handle badly: synthetic street scenes seen through a hazy,
 low-contrast camera (``0.35 I + 100``), where the network's D1 roughly doubles while SGBM's
-confident matches stay right (docs/BENCHMARKS.md "Online adaptation").
+confident matches stay right (docs/EXPERIMENTS.md "Online adaptation").
 """
 from __future__ import annotations
 

@@ -181,7 +181,7 @@ class OnlineLearner:
         """Start the learner thread. Lowers the interpreter's thread switch interval to
         ``gil_switch_interval_s``: a training step is hundreds of short torch calls, each giving
         the GIL back, and with the default 5 ms the subscription callbacks' Python work stalls it
-        (and the engine lock it holds) for seconds (docs/BENCHMARKS.md, "Online adaptation")."""
+        (and the engine lock it holds) for seconds (docs/EXPERIMENTS.md, "Online adaptation")."""
         interval = self.cfg.get("gil_switch_interval_s")
         if interval and interval < sys.getswitchinterval():
             sys.setswitchinterval(float(interval))

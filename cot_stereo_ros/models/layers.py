@@ -33,7 +33,7 @@ def groupwise_correlation(fl: torch.Tensor, fr: torch.Tensor, levels: int, group
     Group g holds channels g, g + G, g + 2G, ... (interleaved: the features come from a learned
     1x1 projection, so any fixed assignment is as good). All shifts are one product with an
     unfolded (overlapping, copy-free) view of the right features, and the group sums one GEMM
-    with a 0/1 channel-to-group matrix: 1.5x faster on CPU than a loop over levels (docs/BENCHMARKS.md).
+    with a 0/1 channel-to-group matrix: 1.5x faster on CPU than a loop over levels (docs/EXPERIMENTS.md).
     Entry [b * D + d, g, y, x] = <fl_g(x), fr_g(x - d)>, 0 where x < d: one 2D map per (pair,
     disparity) for level-shared 2D convolutions. Computed in NHWC, returned channels_last.
     """
