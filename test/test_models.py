@@ -278,6 +278,24 @@ def test_context_stage_starts_as_the_identity():
     assert with_ctx.ctx_out.weight.grad.abs().sum() > 0
 
 
+def test_grown_checkpoint_adds_the_volume_context_as_the_identity(tmp_path):
+    from cot_stereo_ros.models.checkpoint import grown_model
+
+    base = small("fast").eval()
+    path = save_checkpoint(tmp_path / "base.pt", base)
+    grown = grown_model(path, volume_context_channels=8, volume_context_dilations=[1, 2]).eval()
+    assert grown.volume_context and not base.volume_context
+    assert sum(p.numel() for p in grown.parameters()) > sum(p.numel() for p in base.parameters())
+    left, right = pair(1, 40, 96)
+    with torch.no_grad():
+        assert torch.equal(grown(left, right), base(left, right))
+    grown.train()
+    grown(left, right).mean().backward()  # the zero output conv receives a gradient: it can learn
+    assert grown.vctx_out.weight.grad.abs().sum() > 0
+    with pytest.raises(CheckpointError, match="does not only add modules"):
+        grown_model(path, channels=[16, 24])  # changes the shape of saved weights
+
+
 def test_checkpoint_missing_a_later_option_rebuilds_the_old_network(tmp_path):
     """A checkpoint written before the context stage existed has no ``context_dilations`` key:
     it must rebuild without that stage (constructor default), not with models.yaml's."""

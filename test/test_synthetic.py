@@ -245,6 +245,12 @@ def test_folder_cli(tmp_path, capsys):
     with pytest.raises(ConfigError, match="unknown synthetic domain"):
         main([str(tmp_path / "e"), "--domain", "mars"])
     assert not (tmp_path / "e").exists()
+    with pytest.raises(ConfigError, match="unknown config key 'nope'"):
+        main([str(tmp_path / "f"), "--set", "objects.nope=1"])
+    assert not (tmp_path / "f").exists()
+    # --set reaches the generator: a wider rig is rendered wider
+    assert main([str(tmp_path / "g"), "--pairs", "1", "--scale", "0.1", "--set", "rig.width=2484"]) == 0
+    assert open_folder(tmp_path / "g")[0].left.shape[1] == 2 * r[0].left.shape[1]
 
 
 def test_float32_inwards_bounds_compare_like_the_float64_ones():

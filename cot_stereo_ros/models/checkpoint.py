@@ -181,3 +181,23 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     model.eval()
     meta = {k: v for k, v in data.items() if k != "state_dict"}
     return model, meta
+
+
+def grown_model(path: str | Path, **options: Any) -> StereoModel:
+    """The network of checkpoint ``path`` with build ``options`` changed that only add modules
+    (e.g. the fast backbone's ``volume_context_channels``): every saved weight is loaded, the
+    added modules keep their initialisation. The backbones' added stages start as the identity
+    (zero-initialised outputs), so the grown network computes what the saved one did and training
+    continues from there. CheckpointError if a saved weight has no place or changes shape."""
+    data = read_checkpoint(path)
+    try:
+        model = build_model(data["backbone"], shipped=False, **{**data["config"], **options})
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: cannot grow backbone {data['backbone']!r} with {options}: {exc}") from None
+    own = model.state_dict()
+    for key, value in data["state_dict"].items():
+        if key not in own or own[key].shape != value.shape:
+            raise CheckpointError(f"{path}: {options} does not only add modules: saved weight {key!r} "
+                                  f"{tuple(value.shape)} has no place in the grown network")
+    model.load_state_dict(data["state_dict"], strict=False)
+    return model

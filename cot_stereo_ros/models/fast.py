@@ -90,14 +90,17 @@ class FastStereo(StereoModel):
                  refine_channels: int = 16, refine_radius: int = 2,
                  refine_dilations: Sequence[int] = (1, 2), convex_factor: int = 2,
                  context_channels: int = 16, context_dilations: Sequence[int] = (),
+                 volume_context_channels: int = 0, volume_context_dilations: Sequence[int] = (1, 2, 4, 8),
                  mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
         channels, agg_channels, refine_dilations = list(channels), list(agg_channels), list(refine_dilations)
-        context_dilations = list(context_dilations)
+        context_dilations, volume_context_dilations = list(context_dilations), list(volume_context_dilations)
         super().__init__(dict(max_disp=max_disp, channels=channels, groups=groups, agg_channels=agg_channels,
                               match_channels=match_channels, refine_channels=refine_channels,
                               refine_radius=refine_radius, refine_dilations=refine_dilations,
                               convex_factor=convex_factor, context_channels=context_channels,
-                              context_dilations=context_dilations, mean=list(mean), std=list(std)),
+                              context_dilations=context_dilations,
+                              volume_context_channels=volume_context_channels,
+                              volume_context_dilations=volume_context_dilations, mean=list(mean), std=list(std)),
                          max_disp, mean, std)
         if max_disp % 8 or max_disp < 16:
             raise ValueError(f"max_disp must be a multiple of 8 and >= 16, got {max_disp}")
@@ -134,6 +137,17 @@ class FastStereo(StereoModel):
             self.ctx_in = nn.Conv2d(c8 + 2, cc, 3, 1, 1)
             self.ctx_blocks = nn.Sequential(*[ResBlock(cc, d) for d in context_dilations])
             self.ctx_out = _zero(nn.Conv2d(cc, 1, 3, 1, 1))
+        # 4c. volume-aware context at 1/8 (off when volume_context_channels is 0): like 4b, but it
+        # sees the whole matching distribution (softmax over the levels), not only its mean and
+        # peak, so it can choose between a near and a far match where both score (thin
+        # structures before a background, repeated texture); zero-initialised output, so it too
+        # starts as the identity and a network trained without it loads unchanged
+        self.volume_context = int(volume_context_channels) > 0
+        if self.volume_context:
+            vc = int(volume_context_channels)
+            self.vctx_in = nn.Conv2d(c8 + 1 + self.levels, vc, 3, 1, 1)
+            self.vctx_blocks = nn.Sequential(*[ResBlock(vc, d) for d in volume_context_dilations])
+            self.vctx_out = _zero(nn.Conv2d(vc, 1, 3, 1, 1))
         # 5. residual matching at 1/4
         self.temp4 = nn.Parameter(torch.tensor(10.0))
         self.ref_feat = nn.Conv2d(c4, rc, 3, 1, 1)
@@ -206,6 +220,11 @@ class FastStereo(StereoModel):
             d8 = d8 + self.ctx_out(self.ctx_blocks(c)).float()
         else:
             d8 = soft_argmin(logits)  # in 1/8 px
+        if self.volume_context:
+            with exact(logits):
+                probs = torch.softmax(logits.float(), 1)
+            c = self.act(self.vctx_in(torch.cat((x8[:b].float(), d8 / nl, probs), 1)))
+            d8 = d8 + self.vctx_out(self.vctx_blocks(c)).float()
         # 1/4: local matching around the upsampled estimate + learned residual
         d4 = F.interpolate(d8, scale_factor=2, mode="bilinear", align_corners=False) * 2
         m4 = _unit(_pointwise(self.match4, x4).float())

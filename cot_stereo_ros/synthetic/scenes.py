@@ -23,7 +23,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from cot_stereo_ros.config import ConfigError, load_config, merge
+from cot_stereo_ros.config import ConfigError, load_config, merge, parse_overrides
 from cot_stereo_ros.metrics import truth_valid
 from cot_stereo_ros.synthetic.render import CameraResponse, Surface, World, expose, render_surfaces, render_views, rotation_cw
 from cot_stereo_ros.synthetic.textures import TextureBank, texture_bank
@@ -577,7 +577,8 @@ def render_drive(n_frames: int, seed: int, cfg: Mapping[str, Any] | None = None,
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m cot_stereo_ros.synthetic.scenes OUT_DIR [--pairs N] [--seed S] [--scale F]
-    [--domain D] [--drive] [--family street|objects]``: write scenes (or one drive) as a synthetic dataset folder."""
+    [--domain D] [--drive] [--family street|objects] [--set KEY=VALUE ...]``: write scenes (or one drive)
+    as a synthetic dataset folder; ``--set`` overrides config/synthetic.yaml (``--set objects.flat_prob=0.5``)."""
     import argparse
     from pathlib import Path
 
@@ -593,13 +594,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--drive", action="store_true", help="consecutive frames of one drive instead of independent scenes")
     p.add_argument("--family", choices=("street", "objects"), default=None,
                    help="scene family: street (the driving world, default) or objects (Scene Flow-like random objects)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config/synthetic.yaml setting, e.g. --set objects.flat_prob=0.5 (repeatable)")
     a = p.parse_args(argv)
     out = Path(a.out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"{out}: already exists and is not an empty folder")
     if a.pairs < 1:
         raise ConfigError(f"--pairs must be >= 1, got {a.pairs}")
-    cfg = {"render_scale": a.scale, **({"family": a.family} if a.family else {})}
+    cfg = {**parse_overrides(a.set), "render_scale": a.scale, **({"family": a.family} if a.family else {})}
     if a.drive and a.family == "objects":
         raise ConfigError("--drive renders the street family only")
     make_rig(synthetic_config(cfg, a.domain))  # bad settings fail before anything is written
