@@ -12,6 +12,8 @@ fast:
   convex_factor: 2         # convex upsampling from 1/4 by 2 then bilinear x2 (4: convex all the way)
   context_channels: 16     # 1/8 context propagation (fills textureless regions from their surroundings)
   context_dilations: [1, 2, 4, 8]  # one residual block per entry; [] = no context stage
+  volume_context_channels: 0       # 1/8 context that also sees the matching distribution; 0 = off
+  volume_context_dilations: [1, 2, 4, 8]
 leastereo:
   max_disp: 192            # multiple of 12; 192 = the published network
   filter_multiplier: 8

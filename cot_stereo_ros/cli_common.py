@@ -51,13 +51,15 @@ def run_cli(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | N
     exit code 2."""
     import logging
 
-    logger = logging.getLogger("cot_stereo_ros")
     handler = logging.StreamHandler(sys.stdout)
     handler.setFormatter(logging.Formatter("%(message)s"))
-    level, propagate = logger.level, logger.propagate
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
-    logger.propagate = False
+    # the package's modules, and the CLI module itself when it runs as ``python -m`` (``__main__``)
+    loggers = [logging.getLogger("cot_stereo_ros"), logging.getLogger("__main__")]
+    saved = [(lg.level, lg.propagate) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(handler)
+        lg.setLevel(logging.INFO)
+        lg.propagate = False
     try:
         return main(argv)
     except KeyboardInterrupt:
@@ -69,6 +71,7 @@ def run_cli(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | N
         print(f"error: {one_line(exc)}", file=sys.stderr)
         return EXIT_USER_ERROR
     finally:
-        logger.removeHandler(handler)
-        logger.setLevel(level)
-        logger.propagate = propagate
+        for lg, (level, propagate) in zip(loggers, saved):
+            lg.removeHandler(handler)
+            lg.setLevel(level)
+            lg.propagate = propagate

@@ -7,6 +7,7 @@ For trying the bag tools without a recording: ``make_drive drive.bag --frames 40
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from typing import Sequence
@@ -69,10 +70,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         print(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
         return 2
-    print(f"wrote {args.out} ({fmt}, {args.frames} pairs {rig.width}x{rig.height}, topics {topics.left_image}, "
-          f"{topics.right_image}, {topics.left_info}, {topics.right_info}) in {time.monotonic() - t0:.1f} s")
+    logging.getLogger(__name__).info(f"wrote {args.out} ({fmt}, {args.frames} pairs {rig.width}x{rig.height}, "
+                                     f"topics {topics.left_image}, "
+                                     f"{topics.right_image}, {topics.left_info}, {topics.right_info}) "
+                                     f"in {time.monotonic() - t0:.1f} s")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from cot_stereo_ros.cli_common import run_cli
+
+    sys.exit(run_cli(main))

@@ -10,6 +10,7 @@ Defaults: config/train.yaml (section ``dataset`` picks the data). The result is
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from pathlib import Path
@@ -93,9 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         state = "interrupted, state saved" if result.interrupted else "done"
         val = "" if not result.validation else " " + " ".join(f"{k}={v:.3f}" for k, v in result.validation.items())
-        print(f"{state}: step {result.step}/{result.total_steps}{val}; network A: {result.checkpoint}")
+        logging.getLogger(__name__).info(f"{state}: step {result.step}/{result.total_steps}{val}; "
+                                         f"network A: {result.checkpoint}")
     return 130 if result.interrupted else 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .cli_common import run_cli
+
+    sys.exit(run_cli(main))

@@ -142,3 +142,14 @@ def test_constructor_defaults_agree_with_the_shipped_yaml():
     for cls, section in ((ProxyConfig, "proxy"), (CameraConfig, "camera")):
         assert all(f.default is dataclasses.MISSING for f in dataclasses.fields(cls))
         assert set(shipped[section]) == {f.name for f in dataclasses.fields(cls)}, section
+
+
+def test_a_cli_run_as_a_module_prints_its_own_log_lines(tmp_path):
+    """``python -m cot_stereo_ros.X``: the module's logger is ``__main__``; run_cli prints it too."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "cot_stereo_ros.synthetic.scenes", str(tmp_path / "s"), "--pairs", "1",
+                           "--scale", "0.05"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-1000:]
+    assert f"wrote 1 pair(s) to {tmp_path / 's'}" in done.stdout

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import logging
 import math
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -609,7 +610,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     samples = (render_drive(a.pairs, a.seed, cfg, a.domain) if a.drive
                else (render_pair(a.seed + i, cfg, a.domain) for i in range(a.pairs)))
     save_synthetic_folder(samples, out)
-    print(f"wrote {a.pairs} pair(s) to {out}")
+    logging.getLogger(__name__).info(f"wrote {a.pairs} pair(s) to {out}")
     return 0
 
 
