@@ -85,7 +85,7 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
                               precision=cfg.get("precision", "auto"),
                               occlusion="range" if cfg.get("occlusion") else "none",
-                              fill_inconsistent=bool(cfg.get("fill")))
+                              fill_inconsistent=bool(cfg.get("fill")), fuse_sgbm=bool(cfg.get("fuse")))
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
         label = engine.describe()
     base_rss = _rss_mb()
@@ -132,7 +132,9 @@ def _configs(args) -> list[tuple[str, dict]]:
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
                                            **sc, **pc}))
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
-                                           "fill": True, **sc, **pc}))  # disparity_node's defaults
+                                           "fill": True, **sc, **pc}))
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
+                                           "fill": True, "fuse": True, **sc, **pc}))  # disparity_node's defaults
     return out
 
 
@@ -143,7 +145,8 @@ def _name(cfg: dict) -> str:
         return "OpenCV StereoBM (128 disp, block 15)"
     scale = f" @ scale {cfg['scale']:g}" if cfg.get("scale", 1.0) != 1.0 else ""
     scale += f" {cfg['precision']}" if cfg.get("precision") else ""
-    extra = (" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
+    extra = ((" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
+             + (" + SGBM fusion" if cfg.get("fuse") else ""))
     if cfg.get("options"):
         extra += " " + json.dumps(cfg["options"], separators=(",", ":"))
     return f"{cfg['backbone']} / {cfg['backend']}{scale}{extra}"

@@ -8,8 +8,9 @@ Groups (each scored on all pixels with ground truth and on the non-occluded ones
 - ``middlebury2014Q``: ``DATA/real_dev/middlebury2014Q`` (``mask0nocc.png``);
 - ``motorcycle``: the Middlebury 2014 Motorcycle pair that scikit-image installs (no occlusion mask).
 
-Configurations (``--configs``): ``node`` (what disparity_node publishes with its shipped defaults:
-the two-view pass with the left-right fill and blend), ``network`` (the left view's estimate
+Configurations (``--configs``): ``node`` (what disparity_node publishes with its shipped defaults,
+profile accurate: the two-view pass with the left-right fill and blend, and SGBM's confident
+matches fused), ``nofuse`` (the same without the fusion), ``network`` (the left view's estimate
 alone), ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has
 it, else fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8),
 ``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``int8`` (the
@@ -23,7 +24,7 @@ pixels of a group. The data folder is an argument; it is not part of the reposit
 
 Usage:
     .venv/bin/python bench/bench_real.py ../shared/data [--checkpoint PATH | --checkpoint NAME=PATH ...]
-        [--groups kitti2012,eth3d,middlebury2014Q,motorcycle] [--configs node,network,realtime,sgbm]
+        [--groups kitti2012,eth3d,middlebury2014Q,motorcycle] [--configs node,nofuse,network,realtime,sgbm]
         [--json out.json] [--markdown out.md]
 """
 from __future__ import annotations
@@ -43,7 +44,7 @@ import numpy as np
 from cot_stereo_ros.evaluate import json_safe
 
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
-CONFIGS = ("node", "network", "realtime", "sgbm", "int8", "balanced", "realtime@SCALE")
+CONFIGS = ("node", "nofuse", "network", "realtime", "sgbm", "int8", "balanced", "realtime@SCALE")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
@@ -78,7 +79,9 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
             runners["sgbm"] = lambda p: sgbm_disparity(p.left, p.right, num_disp=sgbm_range(p))
             continue
         for name, ckpt in checkpoints.items():
-            if cfg == "node":
+            if cfg == "node":  # profile accurate: both views, the fill and SGBM's confident matches
+                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True)
+            elif cfg == "nofuse":  # the same without the SGBM fusion (the node's default before it)
                 eng = StereoEngine(ckpt, fill_inconsistent=True)
             elif cfg == "network":
                 eng = StereoEngine(ckpt, occlusion="none")
@@ -164,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", action="append", default=[],
                    help="network checkpoint, or NAME=PATH; repeat to compare (default: the shipped weights)")
     p.add_argument("--groups", default=",".join(GROUPS), help=f"comma-separated subset of {','.join(GROUPS)}")
-    p.add_argument("--configs", default="node,network,realtime,sgbm",
+    p.add_argument("--configs", default="node,nofuse,network,realtime,sgbm",
                    help=f"comma-separated subset of {','.join(CONFIGS)} (int8 quantises per image size: slow)")
     p.add_argument("--json", type=Path, help="write every figure (pooled and per pair) here")
     p.add_argument("--markdown", type=Path, help="write the table here")

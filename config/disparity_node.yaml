@@ -4,8 +4,8 @@
 disparity_node:
   ros__parameters:
     # --- model (read-only: fixed at start-up) ---
-    profile: accurate         # accurate | balanced | realtime: sets scale, precision, fill_inconsistent and
-                              # occlusion.method together (README "Profiles"); each of them given with -p overrides it
+    profile: accurate         # accurate | balanced | realtime: sets scale, precision, fill_inconsistent,
+                              # occlusion.method and fuse_sgbm together (README "Profiles"); each given with -p overrides it
     checkpoint: ""            # "" = the shipped weights
     backend: torch            # torch | onnxruntime
     onnx_path: ""             # onnxruntime: an exported .onnx; "" = export on first use per image size
@@ -15,6 +15,7 @@ disparity_node:
     precision: auto           # auto (fp16 on CUDA, fp32 on CPU) | fp32 | bf16 (CPUs with AVX512-BF16/AMX: faster) | fp16
     fill_inconsistent: true   # left-right check + background fill of failing pixels (costs the right-view pass)
     lr_blend: 0.5             # fill_inconsistent: right view's weight where the views agree (0 = left alone)
+    fuse_sgbm: true           # SGBM's confident matches replace the network's disparity (two SGBM runs per frame)
     image_transport: raw      # raw (Image) | compressed (CompressedImage on <topic>/compressed)
     # --- synchronisation (names as stereo_image_proc's disparity node; runtime) ---
     approximate_sync: false   # false: identical stamps; true: within the tolerance below

@@ -23,7 +23,7 @@ import os
 import tempfile
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import cv2
 import numpy as np
@@ -199,12 +199,18 @@ class StereoEngine:
     background row neighbour (needs the right-view pass on every call; see docs/EXPERIMENTS.md).
     ``lr_blend`` in [0, 1] (with ``fill_inconsistent``): where the check passes, the disparity is
     ``(1 - lr_blend) d_L + lr_blend d_R(x - d_L)``; 0 keeps the left view's estimate.
+    ``fuse_sgbm``: where OpenCV SGBM's match on the full-resolution pair passes the proxy labels'
+    confidence tests (:mod:`.confident`, ``fusion`` = overrides of config/train.yaml's ``proxy``
+    section), it replaces the network's disparity (the occlusion map stays the network's). On the
+    real development set this lowers D1 by 13-23 % per group, at the cost of two SGBM runs per pair
+    (docs/BENCHMARKS.md).
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
                  device: str = "cpu", threads: int | None = None, scale: float = 1.0,
                  occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
-                 fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto") -> None:
+                 fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto",
+                 fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -219,6 +225,13 @@ class StereoEngine:
             raise ValueError(f"lr_blend must be a number in [0, 1], got {lr_blend!r}")
         self.backend, self.occlusion, self.scale = backend, occlusion, float(scale)
         self.fill_inconsistent, self.lr_blend = fill_inconsistent, float(lr_blend)
+        if not isinstance(fuse_sgbm, bool):
+            raise ValueError(f"fuse_sgbm must be True or False, got {fuse_sgbm!r}")
+        from .confident import ProxyConfig
+
+        self.fuse_sgbm, self.fusion = fuse_sgbm, ProxyConfig.from_dict(fusion)  # ProxyError: a ValueError
+        if self.fusion.agree_network is not None:
+            raise ValueError("fusion: agree_network compares SGBM with the network it would replace; leave it null")
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
         self.precision = _resolve_precision(precision, backend, self.device)  # "fp32" | "bf16" | "fp16"
@@ -276,9 +289,10 @@ class StereoEngine:
         amp = f" {self.precision}" if self.precision != "fp32" else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
+        fuse = "; confident SGBM matches fused" if self.fuse_sgbm else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
-                f"occlusion {self.occlusion}{fill}")
+                f"occlusion {self.occlusion}{fill}{fuse}")
 
     # -- weights (online adaptation) ---------------------------------------------------------------
     def exclusive(self) -> threading.Lock:
@@ -331,6 +345,7 @@ class StereoEngine:
         Raises ValueError on bad input (size mismatch, not 3 channels, not uint8, empty).
         """
         lnp, rnp, batched = _validate(left, right)
+        full = (lnp, rnp)
         want_occ = self.occlusion != "none" and occlusion is not False
         two_views = want_occ or self.fill_inconsistent
         n, h, w, _ = lnp.shape
@@ -354,10 +369,19 @@ class StereoEngine:
             disp_np = _resize_batch(disp_np, w, h, cv2.INTER_LINEAR) * np.float32(w / ws)
             if occ_np is not None:
                 occ_np = np.clip(_resize_batch(occ_np, w, h, cv2.INTER_LINEAR), 0.0, 1.0)
+        if self.fuse_sgbm:
+            disp_np = np.stack([self._fused(d, lf, rf) for d, lf, rf in zip(disp_np, *full)])
         if not batched:
             disp_np = disp_np[0]
             occ_np = occ_np[0] if occ_np is not None else None
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
+
+    def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """``disp`` with SGBM's confident matches in their place (``fuse_sgbm``)."""
+        from .confident import proxy_labels
+
+        sgbm, confident = proxy_labels(left, right, self.fusion)
+        return np.where(confident, sgbm, disp).astype(np.float32, copy=False)
 
 
 def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:

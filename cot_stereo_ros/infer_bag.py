@@ -42,7 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--profile", choices=PROFILES, default=None,
                    help="write what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
-                        "--precision and --[no-]fill-inconsistent given explicitly override it (default: accurate)")
+                        "--precision, --[no-]fill-inconsistent and --[no-]fuse-sgbm given explicitly override it "
+                        "(default: accurate)")
     p.add_argument("--scale", type=float, default=None,
                    help="run the network on images resized by this factor in (0, 1] (default 1, or the profile's)")
     p.add_argument("--precision", default=None, choices=PRECISIONS,
@@ -66,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fill-inconsistent", action=argparse.BooleanOptionalAction, default=None,
                    help="fill pixels that fail the left-right check with their background neighbour (default on, "
                         "as in disparity_node, or the profile's)")
+    p.add_argument("--fuse-sgbm", action=argparse.BooleanOptionalAction, default=None,
+                   help="replace the network's disparity by OpenCV SGBM's where SGBM is confident (default on, as "
+                        "in disparity_node, or the profile's)")
     p.add_argument("--lr-blend", type=float, default=None,
                    help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
                         "(default: as in disparity_node)")
@@ -127,7 +131,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise InferBagError(f"--checkpoint {checkpoint}: no such file")
         blend = {} if args.lr_blend is None else {"lr_blend": args.lr_blend}
         res = resolve_profile(args.profile or "accurate", {"scale": args.scale, "precision": args.precision,
-                                                           "fill_inconsistent": args.fill_inconsistent}, device=args.device)
+                                                           "fill_inconsistent": args.fill_inconsistent,
+                                                           "fuse_sgbm": args.fuse_sgbm}, device=args.device)
         log.info(res.summary())
         st = res.settings
         if st["occlusion"] == "none":
@@ -135,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=st["fill_inconsistent"],
                                   precision=st["precision"], scale=1.0 if st["scale"] == "auto" else st["scale"],
-                                  occlusion=st["occlusion"], **blend)
+                                  occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], **blend)
         except ValueError as exc:
             raise InferBagError(str(exc)) from None
         pending = [st["scale"] == "auto"]  # realtime: measured on the first pair, as the node does

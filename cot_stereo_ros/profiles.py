@@ -1,19 +1,21 @@
 """Inference profiles: one switch for the settings that trade accuracy for speed (torch-free).
 
-``profile`` sets four engine options together; any of them given explicitly (a ROS parameter
+``profile`` sets five engine options together; any of them given explicitly (a ROS parameter
 passed at start-up, a CLI flag) overrides the profile's value:
 
-| profile | scale | precision | fill_inconsistent | occlusion |
-|---|---|---|---|---|
-| ``accurate`` (the defaults) | 1.0 | auto | true | range |
-| ``balanced`` | 0.8 | fastest | true | range |
-| ``realtime`` | auto | fastest | false | none |
+| profile | scale | precision | fill_inconsistent | occlusion | fuse_sgbm |
+|---|---|---|---|---|---|
+| ``accurate`` (the defaults) | 1.0 | auto | true | range | true |
+| ``balanced`` | 0.8 | fastest | true | range | false |
+| ``realtime`` | auto | fastest | false | none | false |
 
 - *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
   1.1-1.3x faster at the same accuracy, docs/EXPERIMENTS.md), fp32 otherwise.
 - *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which the network's one-view
   pass takes no longer than OpenCV SGBM on the same frame, measured once on the first frame
   (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.
+- ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
+  they pass the proxy labels' tests (``StereoEngine(fuse_sgbm=True)``; two SGBM runs per pair).
 
 The CPU capability check is injectable (``bf16=``) so tests cover machines with and without it.
 """
@@ -26,12 +28,14 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 PROFILES = ("accurate", "balanced", "realtime")
-KEYS = ("scale", "precision", "fill_inconsistent", "occlusion")
+KEYS = ("scale", "precision", "fill_inconsistent", "occlusion", "fuse_sgbm")
 REALTIME_SCALES = (1.0, 0.9, 0.8, 0.75, 0.7, 0.6, 0.5)
 _TABLE: dict[str, dict[str, Any]] = {
-    "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range"},
-    "balanced": {"scale": 0.8, "precision": "fastest", "fill_inconsistent": True, "occlusion": "range"},
-    "realtime": {"scale": "auto", "precision": "fastest", "fill_inconsistent": False, "occlusion": "none"},
+    "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range", "fuse_sgbm": True},
+    "balanced": {"scale": 0.8, "precision": "fastest", "fill_inconsistent": True, "occlusion": "range",
+                 "fuse_sgbm": False},
+    "realtime": {"scale": "auto", "precision": "fastest", "fill_inconsistent": False, "occlusion": "none",
+                 "fuse_sgbm": False},
 }
 
 
@@ -76,7 +80,8 @@ class Resolved:
     def summary(self) -> str:
         s = self.settings
         return (f"profile {self.profile}: scale {s['scale']}, precision {s['precision']}, fill_inconsistent "
-                f"{str(s['fill_inconsistent']).lower()}, occlusion {s['occlusion']}" +
+                f"{str(s['fill_inconsistent']).lower()}, occlusion {s['occlusion']}, fuse_sgbm "
+                f"{str(s['fuse_sgbm']).lower()}" +
                 (f" ({'; '.join(self.reasons)})" if self.reasons else ""))
 
 

@@ -267,3 +267,29 @@ def test_calibrate_scale_picks_a_realtime_scale_and_keeps_it(fast_model):
     assert scale in REALTIME_SCALES and engine.scale == scale
     assert timing["sgbm_s"] > 0 and scale in timing["network_s"]
     assert engine.infer(left, right).disparity.shape == (48, 96)
+
+
+def test_fuse_sgbm_puts_the_confident_sgbm_matches_in_place_of_the_network():
+    from cot_stereo_ros.confident import ProxyConfig, proxy_labels
+    from cot_stereo_ros.metrics import disparity_metrics
+    from cot_stereo_ros.synthetic.scenes import render_pair
+
+    s = render_pair(3, {"render_scale": 0.3})
+    plain = StereoEngine(_Const(), occlusion="none").infer(s.left, s.right).disparity
+    fused_engine = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64})
+    fused = fused_engine.infer(s.left, s.right).disparity
+    sgbm, confident = proxy_labels(s.left, s.right, ProxyConfig.from_dict({"num_disp": 64}))
+    assert 0.2 < confident.mean() < 1.0  # a real share of the pixels, not all of them
+    assert np.array_equal(fused[confident], sgbm[confident])
+    assert np.array_equal(fused[~confident], plain[~confident])
+    truth = s.disp_left
+    assert (disparity_metrics(fused, truth, s.valid)["d1_all"] < disparity_metrics(plain, truth, s.valid)["d1_all"])
+    assert "confident SGBM matches fused" in fused_engine.describe()
+    batch = fused_engine.infer(np.stack([s.left, s.left]), np.stack([s.right, s.right])).disparity
+    assert np.array_equal(batch[1], fused)
+    with pytest.raises(ValueError, match="fuse_sgbm must be True or False"):
+        StereoEngine(_Const(), fuse_sgbm="yes")
+    with pytest.raises(ValueError, match="unknown proxy key"):
+        StereoEngine(_Const(), fuse_sgbm=True, fusion={"uniquness": 20})
+    with pytest.raises(ValueError, match="agree_network"):
+        StereoEngine(_Const(), fuse_sgbm=True, fusion={"agree_network": 2.0})

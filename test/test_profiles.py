@@ -8,12 +8,18 @@ from cot_stereo_ros.profiles import (PROFILES, ProfileError, cpu_has_bf16, faste
                                      resolve_profile)
 
 DOC = {  # the table of cot_stereo_ros/profiles.py and the README
-    ("accurate", False): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range"},
-    ("accurate", True): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range"},
-    ("balanced", False): {"scale": 0.8, "precision": "fp32", "fill_inconsistent": True, "occlusion": "range"},
-    ("balanced", True): {"scale": 0.8, "precision": "bf16", "fill_inconsistent": True, "occlusion": "range"},
-    ("realtime", False): {"scale": "auto", "precision": "fp32", "fill_inconsistent": False, "occlusion": "none"},
-    ("realtime", True): {"scale": "auto", "precision": "bf16", "fill_inconsistent": False, "occlusion": "none"},
+    ("accurate", False): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
+                           "fuse_sgbm": True},
+    ("accurate", True): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
+                         "fuse_sgbm": True},
+    ("balanced", False): {"scale": 0.8, "precision": "fp32", "fill_inconsistent": True, "occlusion": "range",
+                          "fuse_sgbm": False},
+    ("balanced", True): {"scale": 0.8, "precision": "bf16", "fill_inconsistent": True, "occlusion": "range",
+                         "fuse_sgbm": False},
+    ("realtime", False): {"scale": "auto", "precision": "fp32", "fill_inconsistent": False, "occlusion": "none",
+                          "fuse_sgbm": False},
+    ("realtime", True): {"scale": "auto", "precision": "bf16", "fill_inconsistent": False, "occlusion": "none",
+                         "fuse_sgbm": False},
 }
 
 
@@ -23,8 +29,10 @@ def test_each_profile_gives_the_documented_settings(profile, bf16):
 
 
 def test_explicit_settings_override_the_profile():
-    r = resolve_profile("realtime", {"scale": 0.6, "fill_inconsistent": True, "precision": None}, bf16=True)
-    assert r.settings == {"scale": 0.6, "precision": "bf16", "fill_inconsistent": True, "occlusion": "none"}
+    r = resolve_profile("realtime", {"scale": 0.6, "fill_inconsistent": True, "precision": None, "fuse_sgbm": True},
+                        bf16=True)
+    assert r.settings == {"scale": 0.6, "precision": "bf16", "fill_inconsistent": True, "occlusion": "none",
+                          "fuse_sgbm": True}
     assert any("scale 0.6 given explicitly" in x for x in r.reasons)
     assert resolve_profile("balanced", {"precision": "fp32"}, bf16=True).settings["precision"] == "fp32"
     assert resolve_profile("realtime", device="cuda:0").settings["precision"] == "fp16"

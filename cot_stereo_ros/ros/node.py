@@ -95,6 +95,9 @@ PARAMS: dict[str, _Spec] = {
     "fill_inconsistent": _Spec("replace the disparity of pixels that fail the left-right consistency check "
                                "(occluded bands, mismatches) by their background row neighbour; runs the "
                                "right-view pass on every frame", True),
+    "fuse_sgbm": _Spec("where OpenCV SGBM's match passes the proxy labels' confidence tests (uniqueness, a "
+                       "mirrored left-right check, speckles), it replaces the network's disparity; two SGBM runs "
+                       "per frame", True),
     "lr_blend": _Spec("with fill_inconsistent: weight of the right view's estimate where the two views agree "
                       "(0 = the left view's alone)", True, range=(0.0, 1.0)),
     "image_transport": _Spec("raw: sensor_msgs/Image on left|right/image_rect; compressed: "
@@ -312,10 +315,10 @@ class DisparityNode(Node):
                                       "parameter (typo? `ros2 param list /disparity_node` shows them all)")
 
     def _resolve_profile(self) -> Resolved:
-        """``profile`` with the start-up overrides of the four settings it sets on top."""
+        """``profile`` with the start-up overrides of the settings it sets (profiles.KEYS) on top."""
         p = self._param
         names = {"scale": "scale", "precision": "precision", "fill_inconsistent": "fill_inconsistent",
-                 "occlusion": "occlusion.method"}
+                 "occlusion": "occlusion.method", "fuse_sgbm": "fuse_sgbm"}
         explicit = {k: p(n) for k, n in names.items() if n in self._parameter_overrides}
         return resolve_profile(p("profile"), explicit, device=p("device"))
 
@@ -420,7 +423,7 @@ class DisparityNode(Node):
                                 threads=p("threads") or None, scale=1.0 if s["scale"] == "auto" else s["scale"],
                                 occlusion=s["occlusion"], onnx_path=p("onnx_path") or None,
                                 fill_inconsistent=s["fill_inconsistent"], lr_blend=p("lr_blend"),
-                                precision=s["precision"])
+                                precision=s["precision"], fuse_sgbm=s["fuse_sgbm"])
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None
