@@ -9,7 +9,7 @@ from cot_stereo_ros.profiles import (PROFILES, ProfileError, cpu_has_bf16, faste
 
 DOC = {  # the table of cot_stereo_ros/profiles.py and the README
     ("accurate", False): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
-                           "fuse_sgbm": True},
+                          "fuse_sgbm": True},
     ("accurate", True): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
                          "fuse_sgbm": True},
     ("balanced", False): {"scale": 0.8, "precision": "fp32", "fill_inconsistent": True, "occlusion": "range",
