@@ -59,6 +59,8 @@ shapes:               # the street world's object shapes (metres; angles in radi
             billboard_height: [0.8, 3.0], raise: [0.0, 1.5], billboard_yaw: [-0.8, 0.8]}
   floating: {max_depth: 35.0, size: [0.4, 3.0], across: [-0.35, 0.35], up: [-0.3, 0.1]}   # across, up: x depth
   backdrop_height: [0.03, 0.12]    # hills / tree line, x its distance
+  ridge: {base: [0.4, 0.7], harmonics: 4, amplitude: [0.05, 0.2], frequency: [0.5, 2.0], phase: [0.0, 6.3]}  # x height
+  behind_camera: 30.0              # the road, sidewalks and buildings start this far behind the camera
 family: street        # street (the driving world) | objects (Scene Flow-like: random objects at random poses)
 objects:              # the objects family (FlyingThings3D-like): every object a closed set of planes
   count: [20, 50]            # objects per scene

@@ -232,7 +232,7 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
     rh = _uni(rng, sc["road_half_width"])
     sw = _uni(rng, sc["sidewalk_width"])
     curb = _uni(rng, sc["curb_height"])
-    z0 = -30.0  # world starts behind the camera (drives, wide field of view near the car)
+    z0 = -float(sh["behind_camera"])  # the world starts behind the camera (drives, wide field of view near the car)
     ground_y, walk_y = h, h - curb
     wide = 1.6 * D
     up = np.array([0, -1.0, 0])
@@ -372,9 +372,11 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
 
     # far backdrop: hills / tree line up to the horizon (its bottom edge meets the ground plane)
     hmax = _uni(rng, sh["backdrop_height"]) * D
-    ridge = [hmax * _uni(rng, [0.4, 0.7])]
-    for k in range(4):
-        ridge += [hmax * _uni(rng, [0.05, 0.2]) / (k + 1), _uni(rng, [0.5, 2.0]) * (k + 1) * 6 / D, _uni(rng, [0, 6.3])]
+    rc = sh["ridge"]  # the skyline: a base height and sinusoids of rising frequency and falling amplitude
+    ridge = [hmax * _uni(rng, rc["base"])]
+    for k in range(int(rc["harmonics"])):
+        ridge += [hmax * _uni(rng, rc["amplitude"]) / (k + 1), _uni(rng, rc["frequency"]) * (k + 1) * 6 / D,
+                  _uni(rng, rc["phase"])]
     b.add([-wide, ground_y - hmax, D], X, Y, (2 * wide, hmax), -Z, "backdrop", shape="ridge", shape_params=tuple(ridge))
 
     app = cfg["appearance"]
