@@ -85,7 +85,8 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
                               precision=cfg.get("precision", "auto"),
                               occlusion="range" if cfg.get("occlusion") else "none",
-                              fill_inconsistent=bool(cfg.get("fill")), fuse_sgbm=bool(cfg.get("fuse")))
+                              fill_inconsistent=bool(cfg.get("fill")), fuse_sgbm=bool(cfg.get("fuse")),
+                              fusion=cfg.get("fusion"))
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
         label = engine.describe()
     base_rss = _rss_mb()
@@ -135,6 +136,10 @@ def _configs(args) -> list[tuple[str, dict]]:
                                            "fill": True, **sc, **pc}))
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
                                            "fill": True, "fuse": True, **sc, **pc}))  # disparity_node's defaults
+                        for fo in args.fusion_options:  # other confidence tests for the fusion
+                            out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
+                                               "occlusion": True, "fill": True, "fuse": True,
+                                               "fusion": json.loads(fo), **sc, **pc}))
     return out
 
 
@@ -146,7 +151,8 @@ def _name(cfg: dict) -> str:
     scale = f" @ scale {cfg['scale']:g}" if cfg.get("scale", 1.0) != 1.0 else ""
     scale += f" {cfg['precision']}" if cfg.get("precision") else ""
     extra = ((" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
-             + (" + SGBM fusion" if cfg.get("fuse") else ""))
+             + (" + SGBM fusion" if cfg.get("fuse") else "")
+             + (" " + json.dumps(cfg["fusion"], separators=(",", ":")) if cfg.get("fusion") else ""))
     if cfg.get("options"):
         extra += " " + json.dumps(cfg["options"], separators=(",", ":"))
     return f"{cfg['backbone']} / {cfg['backend']}{scale}{extra}"
@@ -164,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                         "ONNX Runtime int8 rows (the shipped weights quantised, cached)")
     p.add_argument("--fast-options", nargs="*", default=[], metavar="JSON",
                    help='also time fast-backbone variants built with these options, e.g. \'{"max_disp": 128}\'')
+    p.add_argument("--fusion-options", nargs="*", default=[], metavar="JSON",
+                   help="also the node's defaults with these fuse_sgbm confidence tests, e.g. '{\"lr_tolerance\": 0}'")
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")
     p.add_argument("--repeat", type=int, default=1,
                    help="rounds over all configurations (each a fresh subprocess); the table reports medians")

@@ -16,6 +16,7 @@ disparity_node:
     fill_inconsistent: true   # left-right check + background fill of failing pixels (costs the right-view pass)
     lr_blend: 0.5             # fill_inconsistent: right view's weight where the views agree (0 = left alone)
     fuse_sgbm: true           # SGBM's confident matches replace the network's disparity (two SGBM runs per frame)
+    fuse_sgbm_config: ""      # YAML over config/train.yaml's proxy section (the confidence tests); "" = shipped
     image_transport: raw      # raw (Image) | compressed (CompressedImage on <topic>/compressed)
     # --- synchronisation (names as stereo_image_proc's disparity node; runtime) ---
     approximate_sync: false   # false: identical stamps; true: within the tolerance below

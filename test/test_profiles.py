@@ -94,3 +94,25 @@ def test_node_profile_parameter_resolves_with_explicit_overrides(ros_context):
         node.destroy_node()
     with pytest.raises(NodeConfigError, match="accurate, balanced, realtime"):
         DisparityNode(engine=Engine(), context=ros_context, parameter_overrides=[Parameter("profile", value="fast")])
+
+
+def test_node_fuse_sgbm_config_reaches_the_engine_and_bad_keys_are_named(ros_context, tmp_path):
+    pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+
+    from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError
+
+    good = tmp_path / "one_run.yaml"
+    good.write_text("lr_tolerance: 0.0\nuniqueness: 20\n")
+    node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm_config", value=str(good))])
+    try:
+        assert node.engine.fuse_sgbm and node.engine.fusion.lr_tolerance == 0.0 and node.engine.fusion.uniqueness == 20
+    finally:
+        node.destroy_node()
+    bad = tmp_path / "typo.yaml"
+    bad.write_text("lr_tolerence: 0.0\n")
+    with pytest.raises(NodeConfigError, match="fuse_sgbm_config .*typo.yaml.*unknown proxy key"):
+        DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm_config", value=str(bad))])
+    with pytest.raises(NodeConfigError, match="fuse_sgbm_config"):
+        DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm_config",
+                                                                          value=str(tmp_path / "none.yaml"))])

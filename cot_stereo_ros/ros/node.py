@@ -98,6 +98,9 @@ PARAMS: dict[str, _Spec] = {
     "fuse_sgbm": _Spec("where OpenCV SGBM's match passes the proxy labels' confidence tests (uniqueness, a "
                        "mirrored left-right check, speckles), it replaces the network's disparity; two SGBM runs "
                        "per frame", True),
+    "fuse_sgbm_config": _Spec("a YAML file of confidence tests for fuse_sgbm, over config/train.yaml's proxy "
+                              "section (e.g. {lr_tolerance: 0.0}: one SGBM run, OpenCV's own check only); "
+                              "empty = the shipped tests", True),
     "lr_blend": _Spec("with fill_inconsistent: weight of the right view's estimate where the two views agree "
                       "(0 = the left view's alone)", True, range=(0.0, 1.0)),
     "image_transport": _Spec("raw: sensor_msgs/Image on left|right/image_rect; compressed: "
@@ -418,12 +421,22 @@ class DisparityNode(Node):
 
         p = self._param
         s = self._profile.settings
+        fusion = None
+        if p("fuse_sgbm_config"):
+            from cot_stereo_ros.confident import ProxyConfig
+
+            try:
+                fusion = load_yaml(p("fuse_sgbm_config"))
+                ProxyConfig.from_dict(fusion)
+            except (ValueError, OSError) as exc:
+                raise NodeConfigError(f"fuse_sgbm_config {p('fuse_sgbm_config')}: {str(exc).splitlines()[0]}") from None
         try:
             return StereoEngine(checkpoint=p("checkpoint") or None, backend=p("backend"), device=p("device"),
                                 threads=p("threads") or None, scale=1.0 if s["scale"] == "auto" else s["scale"],
                                 occlusion=s["occlusion"], onnx_path=p("onnx_path") or None,
                                 fill_inconsistent=s["fill_inconsistent"], lr_blend=p("lr_blend"),
-                                precision=s["precision"], fuse_sgbm=s["fuse_sgbm"])
+                                precision=s["precision"], fuse_sgbm=s["fuse_sgbm"],
+                                fusion=fusion)
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None
