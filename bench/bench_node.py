@@ -60,11 +60,11 @@ class SGBMEngine:
 
 
 def _engines(args: argparse.Namespace, tmp: Path):
-    """(label, backend, factory) for SGBM, every backbone x backend asked for and every profile
-    (factory None: the node builds its engine from ``profile``)."""
-    yield "OpenCV SGBM (stereo_image_proc's matcher)", "-", SGBMEngine
+    """(label, backend, factory, profile) for SGBM, every backbone x backend asked for and every
+    profile (factory None: the node builds its engine from ``profile``)."""
+    yield "OpenCV SGBM (stereo_image_proc's matcher)", "-", SGBMEngine, None
     for profile in args.profiles:
-        yield f"profile {profile} (shipped weights)", "node's choice", None
+        yield f"profile {profile} (shipped weights)", "node's choice", None, profile
     if not args.backbones:
         return
     from cot_stereo_ros.engine import StereoEngine
@@ -75,7 +75,7 @@ def _engines(args: argparse.Namespace, tmp: Path):
         for backend in args.backends:
             yield backbone, backend, (lambda c=ckpt, b=backend: StereoEngine(
                 checkpoint=c, backend=b, device="cpu", threads=args.threads or None, scale=args.scale,
-                occlusion="none", precision=args.precision if b == "torch" else "auto"))
+                occlusion="none", precision=args.precision if b == "torch" else "auto")), None
 
 
 def _sample(args: argparse.Namespace):
@@ -243,9 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()[0]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for label, backend, factory in _engines(args, Path(tmp)):
+        for label, backend, factory, profile in _engines(args, Path(tmp)):
             try:
-                profile = label.split()[1] if factory is None else None
                 r = _measure(factory() if factory else None, args, profile)
             except Exception as exc:  # report and go on with the others
                 print(f"{label} {backend}: failed: {exc}", file=sys.stderr, flush=True)

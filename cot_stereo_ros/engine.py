@@ -227,10 +227,12 @@ class StereoEngine:
         self.fill_inconsistent, self.lr_blend = fill_inconsistent, float(lr_blend)
         if not isinstance(fuse_sgbm, bool):
             raise ValueError(f"fuse_sgbm must be True or False, got {fuse_sgbm!r}")
-        from .confident import ProxyConfig
+        self.fuse_sgbm, self.fusion = fuse_sgbm, None
+        if fuse_sgbm or fusion is not None:
+            from .confident import ProxyConfig
 
-        self.fuse_sgbm, self.fusion = fuse_sgbm, ProxyConfig.from_dict(fusion)  # ProxyError: a ValueError
-        if self.fusion.agree_network is not None:
+            self.fusion = ProxyConfig.from_dict(fusion)  # ProxyError: a ValueError
+        if self.fusion is not None and self.fusion.agree_network is not None:
             raise ValueError("fusion: agree_network compares SGBM with the network it would replace; leave it null")
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")

@@ -338,7 +338,7 @@ class ExtractOptions:
 
 @dataclasses.dataclass
 class BagPair:
-    """One synchronised, rectified pair read from a bag (the dataset readers' pairs are ``BagPair``)."""
+    """One synchronised, rectified pair read from a bag (a dataset folder's pairs are ``datasets.readers.StereoPair``)."""
 
     index: int
     stamp_ns: int

@@ -356,7 +356,6 @@ class DisparityNode(Node):
         """Start (creating the learner on first use) or stop online adaptation."""
         if on and self._learner is None:  # OnlineError (a ValueError) names an engine that cannot learn
             from cot_stereo_ros.adaptation.online import OnlineLearner
-            from cot_stereo_ros.config import load_yaml
 
             def log(level: str, text: str) -> None:
                 (self.get_logger().info if level == "info" else self.get_logger().warning)(text)

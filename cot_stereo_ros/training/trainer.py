@@ -395,7 +395,7 @@ class _Run:
         self.rank, self.world, self.is_main = rank, world, rank == 0
         self.seed = int(cfg.get("seed", 0))
         self._plan_length(len(train_set))
-        self._build_networks(init, state)
+        self._set_up_networks(init, state)
         self.train_set, self.start_net = train_set, None  # start_net: A's starting weights, for the proxy agreement test
         if self.ct.proxy > 0 and self.ct.mode != "supervised":
             self.train_set, self.start_net = _with_proxy_labels(train_set, cfg.get("proxy"), self.models[0], state)
@@ -436,7 +436,7 @@ class _Run:
         self.budget_steps = min(self.total, int(budget["steps"])) if budget.get("steps") else self.total
         self.time_budget = float(budget["time_s"]) if budget.get("time_s") else math.inf
 
-    def _build_networks(self, init: str | Path | None, state: Mapping[str, Any] | None) -> None:
+    def _set_up_networks(self, init: str | Path | None, state: Mapping[str, Any] | None) -> None:
         """Networks and optimisers, fresh or from the saved state (step, history and elapsed time too)."""
         models = _build_networks(self.cfg, self.ct.num_networks, None if state else init, self.seed)
         if self.acfg.max_disp is None:
