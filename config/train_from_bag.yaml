@@ -24,6 +24,9 @@ val_fraction: 0.1       # the end of the drive held out for the before/after rep
 safety:                 # never ship a worse network silently (--keep-worse overrides)
   tolerance: 0.0        # the adapted weights are kept only if the held-out photometric error rises by at most this
                         # fraction (0.0: it must not rise); otherwise OUT/adapted.pt holds the starting weights
+  proxy_tolerance: 0.5  # ... and the held-out D1 (%) against SGBM's confident matches (proxy labels of the held-out
+                        # pairs) by at most this many points (null: not judged); it falls in every adaptation
+                        # measured (docs/EXPERIMENTS.md, "The held-out check against SGBM's confident matches")
 report:
   figure_pairs: 3       # held-out pairs shown in before_after.png
   eval_pairs: 20        # held-out pairs used for the photometric error (the first N)

@@ -17,6 +17,7 @@ How often the kept matches are right, per real set: docs/BENCHMARKS.md ("Proxy l
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any, Callable, Mapping
 
@@ -64,6 +65,13 @@ class ProxyConfig:
 
 
 Reference = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def fit_to_width(cfg: ProxyConfig, width: int) -> ProxyConfig:
+    """``cfg`` with SGBM's range cut to half an image ``width`` wide (a multiple of 16, at least
+    16): a range near the width leaves the left columns of a small image without any match."""
+    fit = max(16, min(cfg.num_disp, width // 2) // 16 * 16)
+    return cfg if fit == cfg.num_disp else dataclasses.replace(cfg, num_disp=fit)
 
 
 def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = None,

@@ -159,13 +159,44 @@ def test_a_worse_adaptation_keeps_the_starting_weights(pair_folder, tmp_path, ca
     report = json.loads((out / "report.json").read_text())
     after = report["after"]["photometric_l1_in_view"]  # None: the destroyed network left no pixel to score
     assert after is None or after > report["before"]["photometric_l1_in_view"]
-    assert report["check"] == {"verdict": "worse", "tolerance": 0.0, "kept_starting_weights": True,
+    assert report["check"] == {"verdict": "worse", "tolerance": 0.0, "proxy_tolerance": 0.5, "kept_starting_weights": True,
                                "adapted_weights": str(out / "train" / "network_a.pt")}
     assert (out / "adapted.pt").read_bytes() == Path(default_checkpoint_path()).read_bytes()
     assert "WARNING: the adapted network is worse" in text and "STARTING weights" in text
     assert "worse on the held-out pairs" in (out / "report.md").read_text()
     assert train_from_bag.cli(argv + ["--out", str(tmp_path / "forced"), "--keep-worse"]) == 0
     assert (tmp_path / "forced" / "adapted.pt").read_bytes() != Path(default_checkpoint_path()).read_bytes()
+
+
+def test_the_held_out_check_sees_disparities_the_photometric_error_misses(tmp_path):
+    """Weights with noise added: the check's D1 against the held-out pairs' confident SGBM matches
+    calls them worse even where the photometric tolerance would let anything through."""
+    from cot_stereo_ros.adaptation.check import verdict
+    from cot_stereo_ros.adaptation.offline import evaluate, held_out_labels
+    from cot_stereo_ros.models import load_checkpoint, save_checkpoint
+    from cot_stereo_ros.models.checkpoint import default_checkpoint_path
+    from cot_stereo_ros.synthetic.scenes import render_pair
+
+    class Pairs:  # the pair source interface the check reads: load(i) -> (left, right)
+        scenes = [render_pair(200 + i, {"render_scale": 0.5}) for i in range(2)]
+
+        def load(self, i):
+            return self.scenes[i].left, self.scenes[i].right
+
+    model, _ = load_checkpoint(default_checkpoint_path())
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for v in model.parameters():
+            if v.numel() > 1:
+                v.add_(0.5 * v.std() * torch.randn_like(v))
+    noisy = save_checkpoint(tmp_path / "noisy.pt", model)
+    labels = held_out_labels(Pairs(), [0, 1], None)
+    assert all(ok.mean() > 0.1 for _, ok in labels)
+    before = evaluate(Path(default_checkpoint_path()), Pairs(), [0, 1], 0, labels=labels)
+    after = evaluate(noisy, Pairs(), [0, 1], 0, labels=labels)
+    assert before.proxy_d1 is not None and after.proxy_d1 > before.proxy_d1 + 0.5, (before, after)
+    assert verdict(before, after, float("inf"), proxy_tolerance=0.5) == "worse"
+    assert verdict(before, after, float("inf")) == "better"  # what the photometric check alone would say
 
 
 def test_network_agreement_removes_gross_errors(street):

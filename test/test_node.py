@@ -115,6 +115,10 @@ class Harness:
             self.recv_time[name].append(time.monotonic())
         return cb
 
+    def _holds_info(self, stamps: tuple[int, int]) -> bool:
+        with self.node._info_lock:  # the executor thread appends to the cache meanwhile
+            return all(any(s == st for s, _ in self.node._info[side]) for side, st in zip(("left", "right"), stamps))
+
     def publish(self, stamp_ns: int, left: np.ndarray, right: np.ndarray, info: bool = True,
                 right_stamp_ns: int | None = None, rig: StereoRig | None = None) -> None:
         rig = rig or self.rig
@@ -125,8 +129,7 @@ class Harness:
             self.info_pub["right"].publish(camera_info_msg(ri, hr))
             # Deterministic tests: the node holds this stamp's camera_info before the images go out.
             stamps = (stamp_ns, stamp_ns if right_stamp_ns is None else right_stamp_ns)
-            wait_for(lambda: all(any(s == st for s, _ in self.node._info[side])
-                                 for side, st in zip(("left", "right"), stamps)), 10, "camera_info delivery")
+            wait_for(lambda: self._holds_info(stamps), 10, "camera_info delivery")
         for side, img, hdr in (("left", left, hl), ("right", right, hr)):
             if self.compressed:
                 fmt, data = encode_compressed(img, "png")

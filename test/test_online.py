@@ -7,11 +7,12 @@ confident matches stay right (docs/EXPERIMENTS.md "Online adaptation").
 from __future__ import annotations
 
 import time
+import types
 
 import numpy as np
 import pytest
 
-from cot_stereo_ros.adaptation.check import Score, verdict
+from cot_stereo_ros.adaptation.check import Score, score, verdict
 from cot_stereo_ros.adaptation.online import DutyCycle, OnlineError, OnlineLearner, OnlineSettings
 from cot_stereo_ros.adaptation.reservoir import PairReservoir, ReservoirError
 
@@ -90,6 +91,26 @@ def test_check_verdicts():
     assert verdict(start, Score(4.9, 3.9, 0.20, 4), 0.0, lr_failure_tolerance=0.05) == "worse"
     assert verdict(start, Score(float("inf"), 3.9, 0.1, 4), 1.0) == "worse"
     assert verdict(None, start, 0.0) == "unchecked"
+    labelled = Score(5.0, 4.0, 0.10, 4, proxy_d1=3.0)
+    assert verdict(labelled, Score(4.9, 3.9, 0.10, 4, proxy_d1=3.4), 0.0, proxy_tolerance=0.5) == "better"
+    assert verdict(labelled, Score(4.9, 3.9, 0.10, 4, proxy_d1=3.6), 0.0, proxy_tolerance=0.5) == "worse"
+    assert verdict(labelled, Score(4.9, 3.9, 0.10, 4, proxy_d1=9.0), 0.0) == "better"  # not judged
+    assert verdict(start, Score(4.9, 3.9, 0.10, 4, proxy_d1=9.0), 0.0, proxy_tolerance=0.5) == "better"  # no labels
+
+
+def test_check_scores_disparities_against_the_proxy_labels():
+    class Constant:  # an "engine" whose disparity is 10 px everywhere, no occlusion
+        def infer(self, left, right):
+            return types.SimpleNamespace(disparity=np.full(left.shape[:2], 10.0, np.float32), occlusion=None)
+
+    img = _frame(3)
+    proxy = np.full(img.shape[:2], 10.0, np.float32)
+    proxy[:, :8] = 20.0  # 8 columns where the labels say 20 px: a miss by the D1 rule
+    ok = np.ones(img.shape[:2], bool)
+    ok[:, -4:] = False  # unlabelled columns do not count
+    s = score(Constant(), [(img, img), (img, img)], labels=[(proxy, ok), None])
+    assert s.proxy_d1 == pytest.approx(100.0 * 8 / (img.shape[1] - 4))
+    assert score(Constant(), [(img, img)]).proxy_d1 is None
 
 
 def test_settings_are_checked():
@@ -139,6 +160,29 @@ def test_weights_made_worse_are_refused_and_repeated_refusals_pause(hazy_scenes)
     assert not learner.paused_reason
     learner._check_and_hand_over()
     assert learner.version == 1 and learner.handovers == 1
+
+
+def test_the_proxy_check_refuses_what_the_photometric_check_would_pass(hazy_scenes):
+    import torch
+
+    from cot_stereo_ros.engine import StereoEngine
+
+    engine = StereoEngine(occlusion="none")
+    learner = _learner(engine, proxy_tolerance=0.5)
+    for s in hazy_scenes[:4]:
+        learner._admit(s.left, s.right)
+    start = engine.weights()
+    torch.manual_seed(0)
+    bad = {k: (v + 0.5 * v.std() * torch.randn_like(v) if v.is_floating_point() and v.numel() > 1 else v)
+           for k, v in start.items()}
+    learner.candidate = lambda: bad
+    learner._tolerance, learner._lr_tolerance = float("inf"), None  # the photometric figures pass anything
+    learner._check_and_hand_over()
+    assert learner.refused == 1 and learner.version == 0, learner.last_check
+    assert "D1 against SGBM's confident matches" in learner.last_check
+    learner._proxy_tolerance = None  # without the proxy check the same weights go through
+    learner._check_and_hand_over()
+    assert learner.version == 1
 
 
 def test_a_step_changes_the_learner_not_the_served_weights(hazy_scenes):

@@ -63,7 +63,7 @@ def test_end_to_end_writes_checkpoint_the_engine_loads(trained, tiny_bag):
     for key in ("before", "after"):
         assert np.isfinite(report[key]["photometric_l1_in_view"]) and report[key]["pairs"] == 2
     assert report["time_s"]["total"] > 0 and report["loss"]
-    assert "Held-out photometric error" in (trained / "report.md").read_text()
+    assert "Held-out check" in (trained / "report.md").read_text()
     engine = StereoEngine(checkpoint=str(trained / "adapted.pt"))
     pairs, _ = extract_pairs([tiny_bag], log=lambda m: None)
     out = engine.infer(pairs[0].left, pairs[0].right)

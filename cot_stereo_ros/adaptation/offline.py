@@ -9,7 +9,8 @@ and which weights were written as the output. The report (figures, markdown, JSO
 1. **pairs**: bags are extracted (topic discovery, stamp pairing, rectification, frame
    selection) into the pair cache, reused by later runs on the same bag and settings; folders are
    read in place. The last ``val_fraction`` of the pairs is held out;
-2. **check before**: the starting weights on the held-out pairs (:mod:`.check`);
+2. **check before**: the starting weights on the held-out pairs (:mod:`.check`: photometric
+   error, left-right failures, and D1 against the held-out pairs' own confident SGBM matches);
 3. **train**: proxy labels computed once (when ``coteach.proxy`` > 0), the step count fitted to
    the time budget by a 3-step calibration, then ``training.trainer.train`` (resumed when the
    output folder holds an unfinished run);
@@ -53,6 +54,7 @@ class Adaptation:
     result: Any  # training.trainer.TrainResult
     verdict: str  # check.VERDICTS
     tolerance: float
+    proxy_tolerance: float | None  # points of D1 against the held-out proxy labels (None: not judged)
     kept_start: bool  # the output holds the starting weights (adapted ones worse)
     checkpoint: Path  # the output: OUT/adapted.pt
     resumed: bool
@@ -146,14 +148,28 @@ def open_pairs(paths: list[Path], folders: bool, cfg: dict[str, Any], progress: 
     return cache, reused, time.monotonic() - t0
 
 
-def evaluate(checkpoint: Path, pairs, indices: Sequence[int], figure_pairs: int, device: str = "cpu"):
-    """The held-out photometric check (:mod:`.check`) of a checkpoint, through the engine (the
-    one way to infer), keeping the maps of the figure pairs."""
+def evaluate(checkpoint: Path, pairs, indices: Sequence[int], figure_pairs: int, device: str = "cpu",
+             labels: Sequence[Any] | None = None):
+    """The held-out check (:mod:`.check`) of a checkpoint, through the engine (the one way to
+    infer), keeping the maps of the figure pairs; ``labels``: the pairs' proxy labels."""
     from cot_stereo_ros.adaptation.check import score, score_pairs_of
     from cot_stereo_ros.engine import StereoEngine
 
     engine = StereoEngine(checkpoint=str(checkpoint), device=device if device != "auto" else "cpu", occlusion="lrcheck")
-    return score(engine, score_pairs_of(pairs, indices), keep_maps=figure_pairs)
+    return score(engine, score_pairs_of(pairs, indices), keep_maps=figure_pairs, labels=labels)
+
+
+def held_out_labels(pairs, indices: Sequence[int], proxy: dict[str, Any] | None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """SGBM's confident matches on the held-out pairs (the proxy labels' tests, ``proxy`` of the
+    trainer's config, without the network agreement test), for the check's D1 against them."""
+    from cot_stereo_ros.confident import ProxyConfig, fit_to_width, proxy_labels
+
+    cfg = dataclasses.replace(ProxyConfig.from_dict(proxy), agree_network=None)
+    labels = []
+    for i in indices:
+        left, right = pairs.load(i)
+        labels.append(proxy_labels(left, right, fit_to_width(cfg, left.shape[1])))
+    return labels
 
 
 def starting_checkpoint(init: Path | None, tcfg: dict[str, Any], out: Path) -> Path:
@@ -304,7 +320,11 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
     rep = cfg["report"]
     eval_idx = val_idx[: int(rep["eval_pairs"])]
     device = str(tcfg.get("device", "auto"))
-    before = evaluate(start, pairs, eval_idx, int(rep["figure_pairs"]), device) if eval_idx else None
+    safety = cfg.get("safety") or {}
+    tolerance = float(safety.get("tolerance", 0.0))
+    proxy_tolerance = None if safety.get("proxy_tolerance") is None else float(safety["proxy_tolerance"])
+    labels = held_out_labels(pairs, eval_idx, tcfg.get("proxy")) if eval_idx and proxy_tolerance is not None else None
+    before = evaluate(start, pairs, eval_idx, int(rep["figure_pairs"]), device, labels) if eval_idx else None
 
     if folders:
         fit_crop(tcfg, pairs, train_idx)
@@ -327,20 +347,22 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
             raise AdaptError(f"cannot resume the run in {out / 'train'}: {exc} (--restart to start over)") from None
         raise
     t_train = time.monotonic() - t1
-    after = evaluate(result.checkpoint, pairs, eval_idx, int(rep["figure_pairs"]), device) if eval_idx else None
+    after = evaluate(result.checkpoint, pairs, eval_idx, int(rep["figure_pairs"]), device, labels) if eval_idx else None
 
-    tolerance = float((cfg.get("safety") or {}).get("tolerance", 0.0))
-    verdict = check_verdict(before, after, tolerance)
+    verdict = check_verdict(before, after, tolerance, proxy_tolerance=proxy_tolerance)
     adapted = out / "adapted.pt"
     kept_start = write_output(adapted, start, result.checkpoint, verdict, keep_worse)
     if verdict == "worse":
         kept = (f"{adapted} holds the adapted weights anyway (--keep-worse)" if keep_worse else
                 f"{adapted} holds the STARTING weights; the adapted ones stay in {result.checkpoint} "
                 "(--keep-worse to write them)")
-        log.warning(f"WARNING: the adapted network is worse on the held-out pairs (photometric error "
-                    f"{before.l1_in_view:.3f} -> {after.l1_in_view:.3f}, tolerance {100 * tolerance:g} %): {kept}")
+        figures = f"photometric error {before.l1_in_view:.3f} -> {after.l1_in_view:.3f} (tolerance {100 * tolerance:g} %)"
+        if before.proxy_d1 is not None and after.proxy_d1 is not None:
+            figures += (f", D1 against SGBM's confident matches {before.proxy_d1:.2f} -> {after.proxy_d1:.2f} % "
+                        f"(tolerance {proxy_tolerance:g} points)")
+        log.warning(f"WARNING: the adapted network is worse on the held-out pairs ({figures}): {kept}")
     elif verdict == "unchecked":
         log.info("note: no held-out pairs, so the adapted network was not checked against the starting weights")
     times = {"extract": t_extract, "train": t_train, "total": time.monotonic() - t_start}
     return Adaptation(paths, out, pairs, reused, list(train_idx), list(val_idx), list(eval_idx), init, before,
-                      after, result, verdict, tolerance, kept_start, adapted, bool(resumed), times)
+                      after, result, verdict, tolerance, proxy_tolerance, kept_start, adapted, bool(resumed), times)

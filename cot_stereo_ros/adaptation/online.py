@@ -15,7 +15,8 @@ worker. The node offers it every ``every_n_frames``-th frame it publishes; the l
    frame is being processed or waiting;
 3. **checks** every ``check.every_steps`` steps: the candidate (the moving average of the learner's
    weights) and the weights in use are scored on the held-out pairs (:mod:`.check`: photometric
-   error and left-right failures). A candidate no worse is **handed over** (``engine.load_weights``,
+   error, left-right failures and, when the recipe uses proxy labels, the D1 against the held-out
+   pairs' own labels). A candidate no worse is **handed over** (``engine.load_weights``,
    between two frames) and the weights version goes up; a worse one is refused, the learner goes
    back to the weights in use, and ``check.max_failures`` refusals in a row pause adaptation;
 4. keeps to ``max_share`` of the wall-clock time: after each piece of work that took t seconds it
@@ -139,7 +140,8 @@ class OnlineLearner:
         self._steps_per_admission = int(step["steps_per_admission"])
         self._check_every, self._max_failures = int(check["every_steps"]), int(check["max_failures"])
         self._tolerance = float(check["tolerance"])
-        self._lr_tolerance = check.get("lr_failure_tolerance")
+        self._lr_tolerance = None if check.get("lr_failure_tolerance") is None else float(check["lr_failure_tolerance"])
+        self._proxy_tolerance = None if check.get("proxy_tolerance") is None else float(check["proxy_tolerance"])
         self._schedule = train["schedule"]
         self._optim = train["optim"]
         self._noise = float(train["init"]["noise"])
@@ -331,13 +333,9 @@ class OnlineLearner:
 
     def _labels(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
         """SGBM proxy labels of an admitted pair, in a disparity range the image can hold."""
-        from cot_stereo_ros.proxy import proxy_labels
+        from cot_stereo_ros.confident import fit_to_width, proxy_labels
 
-        pcfg = self.proxy_cfg
-        fit = max(16, min(pcfg.num_disp, left.shape[1] // 2) // 16 * 16)
-        if fit != pcfg.num_disp:
-            pcfg = dataclasses.replace(pcfg, num_disp=fit)
-        d, ok = proxy_labels(left, right, pcfg)
+        d, ok = proxy_labels(left, right, fit_to_width(self.proxy_cfg, left.shape[1]))
         return {"proxy": d, "proxy_valid": ok}
 
     # -- the learning step ----------------------------------------------------------------------
@@ -406,7 +404,7 @@ class OnlineLearner:
         src = self.emas[0].module if self.emas else self.nets[0]
         return {k: v.detach().to("cpu", copy=True) for k, v in src.state_dict().items()}
 
-    def _score(self, weights: Mapping[str, torch.Tensor], pairs: list) -> Score:
+    def _score(self, weights: Mapping[str, torch.Tensor], pairs: list, labels: list) -> Score:
         self._scorer.model.load_state_dict(weights)
         engine, scorer = self.engine, self._scorer
 
@@ -415,14 +413,16 @@ class OnlineLearner:
                 with engine.exclusive():
                     return scorer.infer(left, right)
 
-        return score(_Shared(), pairs)
+        return score(_Shared(), pairs, labels=labels)
 
     def _check_and_hand_over(self) -> None:
         """Score the candidate on the held-out pairs; hand it over unless it is worse.
 
         Worse: a photometric error above the weights in use by more than ``check.tolerance``
-        (relative), or a left-right failure fraction above the *starting* weights' by more than
-        ``check.lr_failure_tolerance`` (absolute: many small hand-overs cannot add up past it).
+        (relative), a left-right failure fraction above the *starting* weights' by more than
+        ``check.lr_failure_tolerance`` (absolute: many small hand-overs cannot add up past it), or a
+        D1 against the held-out pairs' proxy labels above the weights in use or the starting
+        weights by more than ``check.proxy_tolerance`` points.
         """
         held = self.reservoir.held_out()
         if not held:
@@ -430,15 +430,19 @@ class OnlineLearner:
                 self.last_check = "waiting for held-out pairs"
             return
         pairs = [(e.left, e.right) for e in held]
+        labels = [(e.extras["proxy"], e.extras["proxy_valid"]) if "proxy" in e.extras else None for e in held]
         version_now = self.reservoir.held_out_version
         cand_weights = self.candidate()
-        start, served, cand = self._timed(self._scores, pairs, version_now, cand_weights)
-        worse = (verdict(served, cand, self._tolerance) == "worse"
-                 or (self._lr_tolerance is not None
-                     and verdict(start, cand, float("inf"), float(self._lr_tolerance)) == "worse"))
+        start, served, cand = self._timed(self._scores, pairs, labels, version_now, cand_weights)
+        tol, lr_tol, proxy_tol = self._tolerance, self._lr_tolerance, self._proxy_tolerance
+        worse = (verdict(served, cand, tol, proxy_tolerance=proxy_tol) == "worse"
+                 or verdict(start, cand, float("inf"), lr_tol, proxy_tol) == "worse")
         text = (f"photometric {served.l1_in_view:.3f} -> {cand.l1_in_view:.3f}, left-right failures "
-                f"{served.lr_failures:.3f} -> {cand.lr_failures:.3f} (start {start.lr_failures:.3f}) on "
-                f"{cand.pairs} held-out pairs")
+                f"{served.lr_failures:.3f} -> {cand.lr_failures:.3f} (start {start.lr_failures:.3f})")
+        if cand.proxy_d1 is not None and served.proxy_d1 is not None and start.proxy_d1 is not None:
+            text += f", D1 against SGBM's confident matches {served.proxy_d1:.2f} -> {cand.proxy_d1:.2f} % " \
+                    f"(start {start.proxy_d1:.2f})"
+        text += f" on {cand.pairs} held-out pairs"
         if worse:
             self._refuse(f"refused ({text})")
             return
@@ -451,14 +455,15 @@ class OnlineLearner:
             self.last_check = f"handed over version {self.version} ({text})"
             self._served_score = ((version_now, self.version), cand)
 
-    def _scores(self, pairs: list, version_now: int, cand_weights: Mapping[str, torch.Tensor]) -> tuple[Score, ...]:
+    def _scores(self, pairs: list, labels: list, version_now: int,
+                cand_weights: Mapping[str, torch.Tensor]) -> tuple[Score, ...]:
         """Scores of the starting weights, the weights in use (both kept while the held-out set and
         the version stay) and the candidate on the held-out pairs."""
         if self._start_score is None or self._start_score[0] != version_now:
-            self._start_score = (version_now, self._score(self.start_weights, pairs))
+            self._start_score = (version_now, self._score(self.start_weights, pairs, labels))
         if self._served_score is None or self._served_score[0] != (version_now, self.version):
-            self._served_score = ((version_now, self.version), self._score(self._served, pairs))
-        return self._start_score[1], self._served_score[1], self._score(cand_weights, pairs)
+            self._served_score = ((version_now, self.version), self._score(self._served, pairs, labels))
+        return self._start_score[1], self._served_score[1], self._score(cand_weights, pairs, labels)
 
     def _refuse(self, text: str) -> None:
         with self._lock:

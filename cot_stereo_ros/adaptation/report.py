@@ -42,6 +42,9 @@ def log_summary(a: Adaptation) -> None:
                  f"{a.after.lr_failures:.3f} after")
         log.info(f"held-out photometric error (mean |L - warp(R, d)|, grey levels, {len(a.eval_idx)} pairs): "
                  f"{a.before.l1_in_view:.2f} before -> {a.after.l1_in_view:.2f} after")
+        if a.before.proxy_d1 is not None and a.after.proxy_d1 is not None:
+            log.info(f"held-out D1 against SGBM's confident matches: {a.before.proxy_d1:.2f} % before -> "
+                     f"{a.after.proxy_d1:.2f} % after")
     r, t = a.result, a.times
     why = ", interrupted" if r.interrupted else (", time budget reached" if r.step < r.total_steps else "")
     log.info(f"wrote {a.checkpoint} ({r.step} of {r.total_steps} steps{why}), report {a.out / 'report.md'}; "
@@ -66,7 +69,8 @@ def report_dict(a: Adaptation) -> dict[str, Any]:
         "before": a.before.as_dict() if a.before else None,
         "after": a.after.as_dict() if a.after else None,
         "checkpoint": str(a.checkpoint),
-        "check": {"verdict": a.verdict, "tolerance": a.tolerance, "kept_starting_weights": a.kept_start,
+        "check": {"verdict": a.verdict, "tolerance": a.tolerance, "proxy_tolerance": a.proxy_tolerance,
+                  "kept_starting_weights": a.kept_start,
                   "adapted_weights": str(r.checkpoint)},
         "loss": [{"step": h["step"], "loss": h["loss"]} for h in r.history if "loss" in h],
     }
@@ -100,13 +104,16 @@ def report_markdown(r: dict[str, Any]) -> str:
     lines += ["", "## Extraction", ""] + [f"- {s}" for s in (r.get("extraction") or [])]
     if r.get("before") and r.get("after"):
         b, a = r["before"], r["after"]
-        lines += ["", f"## Held-out photometric error ({b['pairs']} pairs)", "",
+        lines += ["", f"## Held-out check ({b['pairs']} pairs)", "",
                   "| | before | after |", "|---|---|---|",
                   f"| mean abs(L - warp(R, d)), in view, grey levels | {_num(b['photometric_l1_in_view'])} | "
                   f"{_num(a['photometric_l1_in_view'])} |",
                   f"| same, pixels passing the left-right check | {_num(b['photometric_l1_non_occluded'])} | "
                   f"{_num(a['photometric_l1_non_occluded'])} |",
                   f"| fraction failing the left-right check | {b['occluded_fraction']:.3f} | {a['occluded_fraction']:.3f} |",
+                  *([f"| D1 % against SGBM's confident matches | {b['proxy_d1_percent']:.2f} | "
+                     f"{a['proxy_d1_percent']:.2f} |"] if b.get("proxy_d1_percent") is not None
+                    and a.get("proxy_d1_percent") is not None else []),
                   "", "![before/after](before_after.png)"]
     lines += ["", "## Loss", "", "![loss](loss_curve.png)", ""]
     return "\n".join(lines)
