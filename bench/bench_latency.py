@@ -86,7 +86,7 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
                               precision=cfg.get("precision", "auto"),
                               occlusion="range" if cfg.get("occlusion") else "none",
                               fill_inconsistent=bool(cfg.get("fill")), fuse_sgbm=bool(cfg.get("fuse")),
-                              fusion=cfg.get("fusion"))
+                              fuse_bm=bool(cfg.get("fuse_bm")), fusion=cfg.get("fusion"))
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
         label = engine.describe()
     base_rss = _rss_mb()
@@ -136,6 +136,10 @@ def _configs(args) -> list[tuple[str, dict]]:
                                            "fill": True, **sc, **pc}))
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
                                            "fill": True, "fuse": True, **sc, **pc}))  # disparity_node's defaults
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
+                                           "fill": True, "fuse_bm": True, **sc, **pc}))  # profile balanced's fusion
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
+                                           "fuse_bm": True, **sc, **pc}))  # one view + StereoBM fusion
                         for fo in args.fusion_options:  # other confidence tests for the fusion
                             out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                                "occlusion": True, "fill": True, "fuse": True,
@@ -151,7 +155,7 @@ def _name(cfg: dict) -> str:
     scale = f" @ scale {cfg['scale']:g}" if cfg.get("scale", 1.0) != 1.0 else ""
     scale += f" {cfg['precision']}" if cfg.get("precision") else ""
     extra = ((" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
-             + (" + SGBM fusion" if cfg.get("fuse") else "")
+             + (" + SGBM fusion" if cfg.get("fuse") else "") + (" + StereoBM fusion" if cfg.get("fuse_bm") else "")
              + (" " + json.dumps(cfg["fusion"], separators=(",", ":")) if cfg.get("fusion") else ""))
     if cfg.get("options"):
         extra += " " + json.dumps(cfg["options"], separators=(",", ":"))

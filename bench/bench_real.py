@@ -12,8 +12,11 @@ Configurations (``--configs``): ``node`` (what disparity_node publishes with its
 profile accurate: the two-view pass with the left-right fill and blend, and SGBM's confident
 matches fused), ``nofuse`` (the same without the fusion), ``network`` (the left view's estimate
 alone), ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has
-it, else fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8),
-``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``int8`` (the
+it, else fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8, StereoBM's
+confident matches fused),
+``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``realtime_bm@S``
+(the same with StereoBM's confident matches fused), ``balanced_nobm`` (balanced without its
+StereoBM fusion), ``int8`` (the
 left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``; not in the default set:
 each image size is quantised once, about half a minute) and ``sgbm``
 (``baselines.sgbm_disparity``, KITTI-filled by the metrics). SGBM's
@@ -44,7 +47,8 @@ import numpy as np
 from cot_stereo_ros.evaluate import json_safe
 
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
-CONFIGS = ("node", "nofuse", "network", "realtime", "sgbm", "int8", "balanced", "realtime@SCALE")
+CONFIGS = ("node", "nofuse", "network", "realtime", "sgbm", "int8", "balanced", "balanced_nobm", "realtime@SCALE",
+           "realtime_bm@SCALE")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
@@ -85,11 +89,14 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
                 eng = StereoEngine(ckpt, fill_inconsistent=True)
             elif cfg == "network":
                 eng = StereoEngine(ckpt, occlusion="none")
-            elif cfg == "balanced":  # profile balanced: both views and the fill on images resized to 0.8
+            elif cfg == "balanced":  # profile balanced: both views and the fill at 0.8, StereoBM's confident matches
+                eng = StereoEngine(ckpt, fill_inconsistent=True, scale=0.8, precision=fastest_precision("cpu")[0],
+                                   fuse_bm=True)
+            elif cfg == "balanced_nobm":  # the same without the StereoBM fusion (the profile before it)
                 eng = StereoEngine(ckpt, fill_inconsistent=True, scale=0.8, precision=fastest_precision("cpu")[0])
-            elif cfg.startswith("realtime@"):  # profile realtime at a fixed scale (what it measured on a CPU)
-                eng = StereoEngine(ckpt, occlusion="none", scale=float(cfg.split("@", 1)[1]),
-                                   precision=fastest_precision("cpu")[0])
+            elif cfg.startswith(("realtime@", "realtime_bm@")):  # profile realtime at a fixed scale (what it
+                eng = StereoEngine(ckpt, occlusion="none", scale=float(cfg.split("@", 1)[1]),  # measured on a CPU)
+                                   precision=fastest_precision("cpu")[0], fuse_bm=cfg.startswith("realtime_bm@"))
             elif cfg == "int8":  # the network alone, ONNX Runtime int8 (quantised per image size, cached)
                 eng = StereoEngine(ckpt, backend="onnxruntime", precision="int8", occlusion="none")
             else:
@@ -175,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     groups = [g for g in args.groups.split(",") if g]
     configs = [c for c in args.configs.split(",") if c]
     bad = [g for g in groups if g not in GROUPS] + [c for c in configs if c not in CONFIGS
-                                                    and not re.fullmatch(r"realtime@(0\.\d+|1(\.0)?)", c)]
+                                                    and not re.fullmatch(r"realtime(_bm)?@(0\.\d+|1(\.0)?)", c)]
     if bad:
         p.error(f"unknown group/config {bad} (groups: {GROUPS}, configs: {CONFIGS})")
     checkpoints: dict[str, str | None] = {}

@@ -5,7 +5,7 @@ disparity_node:
   ros__parameters:
     # --- model (read-only: fixed at start-up) ---
     profile: accurate         # accurate | balanced | realtime: sets scale, precision, fill_inconsistent,
-                              # occlusion.method and fuse_sgbm together (README "Profiles"); each given with -p overrides it
+                              # occlusion.method, fuse_sgbm and fuse_bm together (README "Profiles"); each given with -p overrides it
     checkpoint: ""            # "" = the shipped weights
     backend: torch            # torch | onnxruntime
     onnx_path: ""             # onnxruntime: an exported .onnx; "" = export on first use per image size
@@ -17,6 +17,7 @@ disparity_node:
     lr_blend: 0.5             # fill_inconsistent: right view's weight where the views agree (0 = left alone)
     fuse_sgbm: true           # SGBM's confident matches replace the network's disparity (two SGBM runs per frame)
     fuse_sgbm_config: ""      # YAML over config/train.yaml's proxy section (the confidence tests); "" = shipped
+    fuse_bm: false            # StereoBM's confident matches instead (one cheap run; config/fusion.yaml; profile balanced)
     image_transport: raw      # raw (Image) | compressed (CompressedImage on <topic>/compressed)
     # --- synchronisation (names as stereo_image_proc's disparity node; runtime) ---
     approximate_sync: false   # false: identical stamps; true: within the tolerance below

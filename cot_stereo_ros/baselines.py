@@ -73,20 +73,31 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disp: int = 128, blo
     return _finish(m.compute(left, right), fill)
 
 
+def bm_matcher(width: int, num_disp: int = 128, block_size: int = 15, uniqueness: int = 15,
+               texture_threshold: int = 10, speckle_size: int = 100, speckle_range: int = 32,
+               lr_tolerance: int = 1) -> cv2.StereoBM:
+    """The one OpenCV StereoBM configuration (prefilter cap 31; texture, uniqueness, speckle and
+    left-right checks as given) for grey images ``width`` wide."""
+    m = cv2.StereoBM_create(numDisparities=_num_disp(num_disp, width), blockSize=block_size)
+    m.setPreFilterCap(31)
+    m.setTextureThreshold(texture_threshold)
+    m.setUniquenessRatio(uniqueness)
+    m.setSpeckleWindowSize(speckle_size)
+    m.setSpeckleRange(speckle_range)
+    m.setDisp12MaxDiff(lr_tolerance)
+    return m
+
+
+def grey(img: np.ndarray) -> np.ndarray:
+    """The grey image StereoBM matches (RGB converted; grey passed through)."""
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+
+
 def bm_disparity(left: np.ndarray, right: np.ndarray, num_disp: int = 128, block_size: int = 15,
                  fill: bool = False) -> np.ndarray:
     """OpenCV block matching on the grey images of a uint8 pair."""
     left, right = _check(left, right)
-    gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY) if left.ndim == 3 else left
-    gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY) if right.ndim == 3 else right
-    m = cv2.StereoBM_create(numDisparities=_num_disp(num_disp, left.shape[1]), blockSize=block_size)
-    m.setPreFilterCap(31)
-    m.setTextureThreshold(10)
-    m.setUniquenessRatio(15)
-    m.setSpeckleWindowSize(100)
-    m.setSpeckleRange(32)
-    m.setDisp12MaxDiff(1)
-    return _finish(m.compute(gl, gr), fill)
+    return _finish(bm_matcher(left.shape[1], num_disp, block_size).compute(grey(left), grey(right)), fill)
 
 
 BASELINES: dict[str, Callable[..., np.ndarray]] = {"sgbm": sgbm_disparity, "bm": bm_disparity}

@@ -1,9 +1,10 @@
-"""Confident classical matches: OpenCV SGBM disparities kept only where confidence tests pass.
+"""Confident classical matches: OpenCV SGBM or StereoBM disparities kept only where confidence tests pass.
 
 The one implementation behind the proxy labels of training and adaptation
-(:mod:`cot_stereo_ros.proxy`, Tonioni et al., ICCV 2017) and the engine's ``fuse_sgbm`` (where
-SGBM is confident its match replaces the network's). The tests, each a field of
-:class:`ProxyConfig` (defaults: ``config/train.yaml``, section ``proxy``):
+(:mod:`cot_stereo_ros.proxy`, Tonioni et al., ICCV 2017), the adaptation's held-out check, and the
+engine's ``fuse_sgbm`` / ``fuse_bm`` (where the matcher is confident its match replaces the
+network's). SGBM's tests, each a field of :class:`ProxyConfig` (defaults: ``config/train.yaml``,
+section ``proxy``):
 
 - ``uniqueness``: SGBM's uniqueness ratio (the best cost beats the second best by this percent);
 - ``lr_tolerance``: a left-right check against SGBM run on the mirrored pair (0: OpenCV's own
@@ -14,6 +15,10 @@ SGBM is confident its match replaces the network's). The tests, each a field of
   this many pixels (null: off).
 
 How often the kept matches are right, per real set: docs/BENCHMARKS.md ("Proxy labels").
+
+StereoBM (:class:`BMConfig`, :func:`bm_confident`; defaults: ``config/fusion.yaml``, section
+``bm``) is the cheap matcher: one run on the grey images with OpenCV's own texture, uniqueness,
+left-right and speckle checks, about a third of SGBM's time at 1242x375.
 """
 from __future__ import annotations
 
@@ -23,11 +28,24 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from cot_stereo_ros.baselines import sgbm_matcher
+from cot_stereo_ros.baselines import bm_matcher, grey, sgbm_matcher
 
 
 class ProxyError(ValueError):
-    """Unusable proxy-label settings or images."""
+    """Unusable confidence-test settings (SGBM or StereoBM) or images."""
+
+
+def _shipped_with(cls: type, file: str, section: str, cfg: Mapping[str, Any] | None, what: str) -> Any:
+    """``cls`` from the shipped ``config/<file>`` section with ``cfg`` on top (unknown keys are an error)."""
+    from cot_stereo_ros.config import config_path, load_yaml
+
+    shipped = dict(load_yaml(config_path(file))[section])
+    cfg = dict(cfg or {})
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise ProxyError(f"unknown {what} key(s) {unknown} (known: {sorted(known)})")
+    return cls(**{**shipped, **cfg})
 
 
 @dataclass
@@ -46,15 +64,7 @@ class ProxyConfig:
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "ProxyConfig":
         """The shipped defaults overridden by ``cfg`` (unknown keys are an error)."""
-        from cot_stereo_ros.config import config_path, load_yaml
-
-        shipped = dict(load_yaml(config_path("train.yaml"))["proxy"])
-        cfg = dict(cfg or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(cfg) - known)
-        if unknown:
-            raise ProxyError(f"unknown proxy key(s) {unknown} (known: {sorted(known)})")
-        out = cls(**{**shipped, **cfg})
+        out = _shipped_with(cls, "train.yaml", "proxy", cfg, "proxy")
         if out.num_disp < 16 or out.block_size < 1 or out.block_size % 2 == 0:
             raise ProxyError(f"proxy needs num_disp >= 16 and an odd block_size, got {out.num_disp}, {out.block_size}")
         if out.lr_tolerance < 0 or out.uniqueness < 0 or out.min_disparity < 0:
@@ -62,6 +72,52 @@ class ProxyConfig:
         if out.agree_network is not None and not out.agree_network > 0:
             raise ProxyError(f"proxy agree_network must be a tolerance > 0 px or null, got {out.agree_network!r}")
         return out
+
+
+@dataclass
+class BMConfig:
+    """StereoBM's confidence tests (module doc); no defaults here: they are ``config/fusion.yaml``'s ``bm``."""
+
+    num_disp: int
+    block_size: int
+    uniqueness: int
+    texture_threshold: int
+    lr_tolerance: int
+    speckle_size: int
+    speckle_range: int
+    min_disparity: float
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "BMConfig":
+        """The shipped defaults overridden by ``cfg`` (unknown keys are an error)."""
+        out = _shipped_with(cls, "fusion.yaml", "bm", cfg, "StereoBM")
+        if out.num_disp < 16 or not 5 <= out.block_size <= 255 or out.block_size % 2 == 0:
+            raise ProxyError(f"StereoBM needs num_disp >= 16 and an odd block_size in 5..255, got {out.num_disp}, "
+                             f"{out.block_size}")
+        if out.uniqueness < 0 or out.texture_threshold < 0 or out.min_disparity < 0 or out.lr_tolerance < -1:
+            raise ProxyError("StereoBM uniqueness, texture_threshold and min_disparity must be >= 0, lr_tolerance >= -1")
+        return out
+
+
+def bm_confident(left: np.ndarray, right: np.ndarray, cfg: BMConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """StereoBM disparity of the left view (float32, pixels; 0 where not confident) and the confident mask."""
+    cfg = cfg or BMConfig.from_dict()
+    left, right = _checked_pair(left, right, "StereoBM")
+    matcher = bm_matcher(left.shape[1], cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
+                         texture_threshold=cfg.texture_threshold, speckle_size=cfg.speckle_size,
+                         speckle_range=cfg.speckle_range, lr_tolerance=cfg.lr_tolerance)
+    raw = matcher.compute(grey(left), grey(right))
+    d = raw.astype(np.float32) / 16.0
+    ok = (raw >= 0) & (d >= max(cfg.min_disparity, 0.0))
+    return np.where(ok, d, 0.0).astype(np.float32), ok
+
+
+def _checked_pair(left: np.ndarray, right: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray]:
+    left, right = np.asarray(left), np.asarray(right)
+    if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3 or left.dtype != np.uint8:
+        raise ProxyError(f"{who} needs two HxWx3 uint8 images of one size, got {left.shape} {left.dtype} "
+                         f"and {right.shape} {right.dtype}")
+    return left, right
 
 
 Reference = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -79,10 +135,7 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
     """SGBM disparity of the left view (float32, pixels; 0 where not confident) and the confident mask.
     ``reference(left, right) -> disparity`` is the network the ``agree_network`` test compares with."""
     cfg = cfg or ProxyConfig.from_dict()
-    left, right = np.asarray(left), np.asarray(right)
-    if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3 or left.dtype != np.uint8:
-        raise ProxyError(f"proxy labels need two HxWx3 uint8 images of one size, got {left.shape} {left.dtype} "
-                         f"and {right.shape} {right.dtype}")
+    left, right = _checked_pair(left, right, "proxy labels")
     h, w = left.shape[:2]
     matcher = sgbm_matcher(w, 3, cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
                            speckle_size=cfg.speckle_size, speckle_range=cfg.speckle_range)

@@ -203,14 +203,16 @@ class StereoEngine:
     confidence tests (:mod:`.confident`, ``fusion`` = overrides of config/train.yaml's ``proxy``
     section), it replaces the network's disparity (the occlusion map stays the network's). On the
     real development set this lowers D1 by 13-23 % per group, at the cost of two SGBM runs per pair
-    (docs/BENCHMARKS.md).
+    (docs/BENCHMARKS.md). ``fuse_bm``: the same with OpenCV StereoBM's confident matches (one run
+    with its own checks, about a third of SGBM's time; ``fusion`` = overrides of
+    config/fusion.yaml's ``bm`` section); fewer pixels, less gain. At most one of the two.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
                  device: str = "cpu", threads: int | None = None, scale: float = 1.0,
                  occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
                  fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto",
-                 fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None) -> None:
+                 fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None, fuse_bm: bool = False) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -225,15 +227,22 @@ class StereoEngine:
             raise ValueError(f"lr_blend must be a number in [0, 1], got {lr_blend!r}")
         self.backend, self.occlusion, self.scale = backend, occlusion, float(scale)
         self.fill_inconsistent, self.lr_blend = fill_inconsistent, float(lr_blend)
-        if not isinstance(fuse_sgbm, bool):
-            raise ValueError(f"fuse_sgbm must be True or False, got {fuse_sgbm!r}")
-        self.fuse_sgbm, self.fusion = fuse_sgbm, None
-        if fuse_sgbm or fusion is not None:
+        for name, value in (("fuse_sgbm", fuse_sgbm), ("fuse_bm", fuse_bm)):
+            if not isinstance(value, bool):
+                raise ValueError(f"{name} must be True or False, got {value!r}")
+        if fuse_sgbm and fuse_bm:
+            raise ValueError("fuse_sgbm and fuse_bm exclude each other: fuse one matcher's confident matches")
+        self.fuse_sgbm, self.fuse_bm, self.fusion = fuse_sgbm, fuse_bm, None
+        if fuse_bm:
+            from .confident import BMConfig
+
+            self.fusion = BMConfig.from_dict(fusion)  # ProxyError: a ValueError
+        elif fuse_sgbm or fusion is not None:
             from .confident import ProxyConfig
 
-            self.fusion = ProxyConfig.from_dict(fusion)  # ProxyError: a ValueError
-        if self.fusion is not None and self.fusion.agree_network is not None:
-            raise ValueError("fusion: agree_network compares SGBM with the network it would replace; leave it null")
+            self.fusion = ProxyConfig.from_dict(fusion)
+            if self.fusion.agree_network is not None:
+                raise ValueError("fusion: agree_network compares SGBM with the network it would replace; leave it null")
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
         self.precision = _resolve_precision(precision, backend, self.device)  # "fp32" | "bf16" | "fp16"
@@ -291,7 +300,8 @@ class StereoEngine:
         amp = f" {self.precision}" if self.precision != "fp32" else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
-        fuse = "; confident SGBM matches fused" if self.fuse_sgbm else ""
+        fuse = ("; confident SGBM matches fused" if self.fuse_sgbm else
+                "; confident StereoBM matches fused" if self.fuse_bm else "")
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")
@@ -371,7 +381,7 @@ class StereoEngine:
             disp_np = _resize_batch(disp_np, w, h, cv2.INTER_LINEAR) * np.float32(w / ws)
             if occ_np is not None:
                 occ_np = np.clip(_resize_batch(occ_np, w, h, cv2.INTER_LINEAR), 0.0, 1.0)
-        if self.fuse_sgbm:
+        if self.fuse_sgbm or self.fuse_bm:
             disp_np = np.stack([self._fused(d, lf, rf) for d, lf, rf in zip(disp_np, *full)])
         if not batched:
             disp_np = disp_np[0]
@@ -379,11 +389,11 @@ class StereoEngine:
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
 
     def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """``disp`` with SGBM's confident matches in their place (``fuse_sgbm``)."""
-        from .confident import proxy_labels
+        """``disp`` with the classical matcher's confident matches in their place (``fuse_sgbm`` / ``fuse_bm``)."""
+        from .confident import bm_confident, proxy_labels
 
-        sgbm, confident = proxy_labels(left, right, self.fusion)
-        return np.where(confident, sgbm, disp).astype(np.float32, copy=False)
+        matched, confident = (bm_confident if self.fuse_bm else proxy_labels)(left, right, self.fusion)
+        return np.where(confident, matched, disp).astype(np.float32, copy=False)
 
 
 def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:

@@ -66,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--num-disp", type=int, default=128, help="disparity range of the baselines (default 128)")
     p.add_argument("--profile", choices=PROFILES, default=None,
                    help="score what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
-                        "--precision, --fill-inconsistent and --fuse-sgbm given explicitly override it (default: the "
+                        "--precision, --fill-inconsistent, --fuse-sgbm and --fuse-bm given explicitly override it (default: the "
                         "network alone)")
     p.add_argument("--scale", type=float, default=None,
                    help="run the network on images resized by this factor in (0, 1] (disparity scored at full size; "
@@ -80,6 +80,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fuse-sgbm", action=argparse.BooleanOptionalAction, default=None,
                    help="replace the network's disparity by OpenCV SGBM's where SGBM's match passes the proxy "
                         "labels' confidence tests (disparity_node's accurate profile; default off, or the profile's)")
+    p.add_argument("--fuse-bm", action=argparse.BooleanOptionalAction, default=None,
+                   help="the same with OpenCV StereoBM's confident matches (one cheap run; disparity_node's balanced "
+                        "profile; default off, or the profile's)")
     p.add_argument("--lr-blend", type=float, default=None,
                    help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
                         "(default: the engine's, as in disparity_node; 0 = the left view's alone)")
@@ -90,7 +93,8 @@ def _model_method(checkpoint: str | None, device: str, scale: float | str = 1.0,
                   fill_inconsistent: bool = False,
                   lr_blend: float | None = None, precision: str = "auto",
                   occlusion: str = "range",
-                  fuse_sgbm: bool = False) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
+                  fuse_sgbm: bool = False,
+                  fuse_bm: bool = False) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
     try:
         from cot_stereo_ros.engine import StereoEngine
     except ImportError as exc:
@@ -109,7 +113,7 @@ def _model_method(checkpoint: str | None, device: str, scale: float | str = 1.0,
     try:
         engine = StereoEngine(checkpoint=str(path), device=device, scale=1.0 if scale == "auto" else scale,
                               fill_inconsistent=fill_inconsistent, precision=precision, occlusion=occlusion,
-                              fuse_sgbm=fuse_sgbm, **blend)
+                              fuse_sgbm=fuse_sgbm, fuse_bm=fuse_bm, **blend)
     except ValueError as exc:
         raise EvaluateError(str(exc)) from None
     pending = [scale == "auto"]
@@ -201,25 +205,25 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
              device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print,
              scale: float | None = None, fill_inconsistent: bool | None = None, lr_blend: float | None = None,
              precision: str | None = None, profile: str | None = None,
-             fuse_sgbm: bool | None = None) -> dict[str, Any]:
+             fuse_sgbm: bool | None = None, fuse_bm: bool | None = None) -> dict[str, Any]:
     """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}.
-    ``scale``, ``fill_inconsistent``, ``lr_blend``, ``precision``, ``fuse_sgbm``: the network's inference options
+    ``scale``, ``fill_inconsistent``, ``lr_blend``, ``precision``, ``fuse_sgbm``, ``fuse_bm``: the network's inference options
     (see ``StereoEngine``; None: its default, or ``profile``'s: ``profiles.resolve_profile``, the explicit ones on
     top)."""
     occlusion = "range"
     if profile is not None:
         try:
             res = resolve_profile(profile, {"scale": scale, "precision": precision, "fill_inconsistent": fill_inconsistent,
-                                            "fuse_sgbm": fuse_sgbm}, device=device)
+                                            "fuse_sgbm": fuse_sgbm, "fuse_bm": fuse_bm}, device=device)
         except ValueError as exc:
             raise EvaluateError(str(exc)) from None
         log(res.summary())
         scale, precision = res.settings["scale"], res.settings["precision"]
         fill_inconsistent, occlusion = res.settings["fill_inconsistent"], res.settings["occlusion"]
-        fuse_sgbm = res.settings["fuse_sgbm"]
+        fuse_sgbm, fuse_bm = res.settings["fuse_sgbm"], res.settings["fuse_bm"]
     scale = 1.0 if scale is None else scale
     precision = "auto" if precision is None else precision
-    fill_inconsistent, fuse_sgbm = bool(fill_inconsistent), bool(fuse_sgbm)
+    fill_inconsistent, fuse_sgbm, fuse_bm = bool(fill_inconsistent), bool(fuse_sgbm), bool(fuse_bm)
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise EvaluateError(f"unknown method(s) {', '.join(unknown) or '(none given)'} (known: {', '.join(METHODS)})")
@@ -230,7 +234,8 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")
-    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend, precision, occlusion, fuse_sgbm)
+    runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend, precision, occlusion, fuse_sgbm,
+                                 fuse_bm)
                    if m == "model"
                    else _baseline_method(m, num_disp)) for m in methods}
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
@@ -267,6 +272,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "profile": profile,
             "scale": engine.scale if engine is not None else scale,
             "fill_inconsistent": fill_inconsistent, "lr_blend": _effective_blend(runners), "fuse_sgbm": fuse_sgbm,
+            "fuse_bm": fuse_bm,
             "precision": getattr(getattr(runners.get("model"), "engine", None), "precision", None),
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
@@ -290,7 +296,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     res = evaluate(args.dataset, methods, args.checkpoint, args.layout, args.max_pairs, args.panels, args.device,
                    args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale,
                    fill_inconsistent=args.fill_inconsistent, lr_blend=args.lr_blend, precision=args.precision,
-                   profile=args.profile, fuse_sgbm=args.fuse_sgbm)
+                   profile=args.profile, fuse_sgbm=args.fuse_sgbm, fuse_bm=args.fuse_bm)
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:

@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--profile", choices=PROFILES, default=None,
                    help="write what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
-                        "--precision, --[no-]fill-inconsistent and --[no-]fuse-sgbm given explicitly override it "
+                        "--precision, --[no-]fill-inconsistent, --[no-]fuse-sgbm and --[no-]fuse-bm given explicitly override it "
                         "(default: accurate)")
     p.add_argument("--scale", type=float, default=None,
                    help="run the network on images resized by this factor in (0, 1] (default 1, or the profile's)")
@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fuse-sgbm", action=argparse.BooleanOptionalAction, default=None,
                    help="replace the network's disparity by OpenCV SGBM's where SGBM is confident (default on, as "
                         "in disparity_node, or the profile's)")
+    p.add_argument("--fuse-bm", action=argparse.BooleanOptionalAction, default=None,
+                   help="the same with OpenCV StereoBM's confident matches (one cheap run; default off, on in the "
+                        "balanced profile)")
     p.add_argument("--lr-blend", type=float, default=None,
                    help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
                         "(default: as in disparity_node)")
@@ -130,9 +133,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not checkpoint.is_file():
                 raise InferBagError(f"--checkpoint {checkpoint}: no such file")
         blend = {} if args.lr_blend is None else {"lr_blend": args.lr_blend}
-        res = resolve_profile(args.profile or "accurate", {"scale": args.scale, "precision": args.precision,
-                                                           "fill_inconsistent": args.fill_inconsistent,
-                                                           "fuse_sgbm": args.fuse_sgbm}, device=args.device)
+        given = {"scale": args.scale, "precision": args.precision, "fill_inconsistent": args.fill_inconsistent,
+                 "fuse_sgbm": args.fuse_sgbm, "fuse_bm": args.fuse_bm}
+        res = resolve_profile(args.profile or "accurate", given, device=args.device)
         log.info(res.summary())
         st = res.settings
         if st["occlusion"] == "none":
@@ -140,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=st["fill_inconsistent"],
                                   precision=st["precision"], scale=1.0 if st["scale"] == "auto" else st["scale"],
-                                  occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], **blend)
+                                  occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], fuse_bm=st["fuse_bm"], **blend)
         except ValueError as exc:
             raise InferBagError(str(exc)) from None
         pending = [st["scale"] == "auto"]  # realtime: measured on the first pair, as the node does

@@ -1,13 +1,13 @@
 """Inference profiles: one switch for the settings that trade accuracy for speed (torch-free).
 
-``profile`` sets five engine options together; any of them given explicitly (a ROS parameter
+``profile`` sets six engine options together; any of them given explicitly (a ROS parameter
 passed at start-up, a CLI flag) overrides the profile's value:
 
-| profile | scale | precision | fill_inconsistent | occlusion | fuse_sgbm |
-|---|---|---|---|---|---|
-| ``accurate`` (the defaults) | 1.0 | auto | true | range | true |
-| ``balanced`` | 0.8 | fastest | true | range | false |
-| ``realtime`` | auto | fastest | false | none | false |
+| profile | scale | precision | fill_inconsistent | occlusion | fuse_sgbm | fuse_bm |
+|---|---|---|---|---|---|---|
+| ``accurate`` (the defaults) | 1.0 | auto | true | range | true | false |
+| ``balanced`` | 0.8 | fastest | true | range | false | true |
+| ``realtime`` | auto | fastest | false | none | false | false |
 
 - *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
   1.1-1.3x faster at the same accuracy, docs/EXPERIMENTS.md), fp32 otherwise.
@@ -16,6 +16,9 @@ passed at start-up, a CLI flag) overrides the profile's value:
   (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.
 - ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
   they pass the proxy labels' tests (``StereoEngine(fuse_sgbm=True)``; two SGBM runs per pair).
+- ``fuse_bm`` (balanced): the same with OpenCV StereoBM's (one run, about a third of SGBM's
+  time). Not in realtime: there its cost would lower the measured scale, and at the lower scale
+  the fused output was worse on the synthetic scenes than the plain one (docs/EXPERIMENTS.md).
 
 The CPU capability check is injectable (``bf16=``) so tests cover machines with and without it.
 """
@@ -28,14 +31,15 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 PROFILES = ("accurate", "balanced", "realtime")
-KEYS = ("scale", "precision", "fill_inconsistent", "occlusion", "fuse_sgbm")
+KEYS = ("scale", "precision", "fill_inconsistent", "occlusion", "fuse_sgbm", "fuse_bm")
 REALTIME_SCALES = (1.0, 0.9, 0.8, 0.75, 0.7, 0.6, 0.5)
 _TABLE: dict[str, dict[str, Any]] = {
-    "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range", "fuse_sgbm": True},
+    "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range", "fuse_sgbm": True,
+                 "fuse_bm": False},
     "balanced": {"scale": 0.8, "precision": "fastest", "fill_inconsistent": True, "occlusion": "range",
-                 "fuse_sgbm": False},
+                 "fuse_sgbm": False, "fuse_bm": True},
     "realtime": {"scale": "auto", "precision": "fastest", "fill_inconsistent": False, "occlusion": "none",
-                 "fuse_sgbm": False},
+                 "fuse_sgbm": False, "fuse_bm": False},
 }
 
 
@@ -81,7 +85,7 @@ class Resolved:
         s = self.settings
         return (f"profile {self.profile}: scale {s['scale']}, precision {s['precision']}, fill_inconsistent "
                 f"{str(s['fill_inconsistent']).lower()}, occlusion {s['occlusion']}, fuse_sgbm "
-                f"{str(s['fuse_sgbm']).lower()}" +
+                f"{str(s['fuse_sgbm']).lower()}, fuse_bm {str(s['fuse_bm']).lower()}" +
                 (f" ({'; '.join(self.reasons)})" if self.reasons else ""))
 
 
@@ -102,6 +106,10 @@ def resolve_profile(profile: str, explicit: Mapping[str, Any] | None = None, dev
         if settings.get(k) != v:
             reasons.append(f"{k} {v} given explicitly")
         settings[k] = v
+    for on, other in (("fuse_sgbm", "fuse_bm"), ("fuse_bm", "fuse_sgbm")):  # one matcher is fused at a time
+        if given.get(on) is True and other not in given and settings[other]:
+            settings[other] = False
+            reasons.append(f"{other} false: {on} given")
     if settings["precision"] == "fastest":  # only when given as such
         settings["precision"] = fastest_precision(device, bf16)[0]
     return Resolved(profile, settings, reasons)

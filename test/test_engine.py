@@ -293,3 +293,28 @@ def test_fuse_sgbm_puts_the_confident_sgbm_matches_in_place_of_the_network():
         StereoEngine(_Const(), fuse_sgbm=True, fusion={"uniquness": 20})
     with pytest.raises(ValueError, match="agree_network"):
         StereoEngine(_Const(), fuse_sgbm=True, fusion={"agree_network": 2.0})
+
+
+def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
+    from cot_stereo_ros.confident import BMConfig, bm_confident
+    from cot_stereo_ros.metrics import disparity_metrics
+    from cot_stereo_ros.synthetic.scenes import render_pair
+
+    s = render_pair(3, {"render_scale": 0.5})
+    plain = StereoEngine(_Const(), occlusion="none").infer(s.left, s.right).disparity
+    engine = StereoEngine(_Const(), occlusion="none", fuse_bm=True)
+    fused = engine.infer(s.left, s.right).disparity
+    bm, confident = bm_confident(s.left, s.right, BMConfig.from_dict())
+    assert 0.1 < confident.mean() < 1.0
+    assert np.array_equal(fused[confident], bm[confident]) and np.array_equal(fused[~confident], plain[~confident])
+    m = confident & s.valid & ~s.occ_left
+    assert (np.abs(bm - s.disp_left)[m] > 3).mean() < 0.06  # its checks keep few gross errors
+    truth = s.disp_left
+    assert disparity_metrics(fused, truth, s.valid)["d1_all"] < disparity_metrics(plain, truth, s.valid)["d1_all"]
+    assert "confident StereoBM matches fused" in engine.describe()
+    with pytest.raises(ValueError, match="exclude each other"):
+        StereoEngine(_Const(), fuse_sgbm=True, fuse_bm=True)
+    with pytest.raises(ValueError, match="unknown StereoBM key"):
+        StereoEngine(_Const(), fuse_bm=True, fusion={"num_disparities": 64})
+    with pytest.raises(ValueError, match="odd block_size"):
+        StereoEngine(_Const(), fuse_bm=True, fusion={"block_size": 8})

@@ -9,17 +9,17 @@ from cot_stereo_ros.profiles import (PROFILES, ProfileError, cpu_has_bf16, faste
 
 DOC = {  # the table of cot_stereo_ros/profiles.py and the README
     ("accurate", False): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
-                          "fuse_sgbm": True},
+                          "fuse_sgbm": True, "fuse_bm": False},
     ("accurate", True): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
-                         "fuse_sgbm": True},
+                         "fuse_sgbm": True, "fuse_bm": False},
     ("balanced", False): {"scale": 0.8, "precision": "fp32", "fill_inconsistent": True, "occlusion": "range",
-                          "fuse_sgbm": False},
+                          "fuse_sgbm": False, "fuse_bm": True},
     ("balanced", True): {"scale": 0.8, "precision": "bf16", "fill_inconsistent": True, "occlusion": "range",
-                         "fuse_sgbm": False},
+                         "fuse_sgbm": False, "fuse_bm": True},
     ("realtime", False): {"scale": "auto", "precision": "fp32", "fill_inconsistent": False, "occlusion": "none",
-                          "fuse_sgbm": False},
+                          "fuse_sgbm": False, "fuse_bm": False},
     ("realtime", True): {"scale": "auto", "precision": "bf16", "fill_inconsistent": False, "occlusion": "none",
-                         "fuse_sgbm": False},
+                         "fuse_sgbm": False, "fuse_bm": False},
 }
 
 
@@ -32,10 +32,19 @@ def test_explicit_settings_override_the_profile():
     r = resolve_profile("realtime", {"scale": 0.6, "fill_inconsistent": True, "precision": None, "fuse_sgbm": True},
                         bf16=True)
     assert r.settings == {"scale": 0.6, "precision": "bf16", "fill_inconsistent": True, "occlusion": "none",
-                          "fuse_sgbm": True}
+                          "fuse_sgbm": True, "fuse_bm": False}
     assert any("scale 0.6 given explicitly" in x for x in r.reasons)
     assert resolve_profile("balanced", {"precision": "fp32"}, bf16=True).settings["precision"] == "fp32"
     assert resolve_profile("realtime", device="cuda:0").settings["precision"] == "fp16"
+
+
+def test_one_matcher_is_fused_at_a_time():
+    r = resolve_profile("balanced", {"fuse_sgbm": True})  # SGBM asked for: the profile's StereoBM gives way
+    assert r.settings["fuse_sgbm"] and not r.settings["fuse_bm"] and any("fuse_bm false" in x for x in r.reasons)
+    r = resolve_profile("accurate", {"fuse_bm": True})
+    assert r.settings["fuse_bm"] and not r.settings["fuse_sgbm"]
+    r = resolve_profile("accurate", {"fuse_bm": True, "fuse_sgbm": True})  # both given: the engine refuses it
+    assert r.settings["fuse_bm"] and r.settings["fuse_sgbm"]
 
 
 def test_bad_profile_lists_what_is_accepted():
@@ -116,3 +125,26 @@ def test_node_fuse_sgbm_config_reaches_the_engine_and_bad_keys_are_named(ros_con
     with pytest.raises(NodeConfigError, match="fuse_sgbm_config"):
         DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm_config",
                                                                           value=str(tmp_path / "none.yaml"))])
+
+
+def test_node_balanced_profile_fuses_stereobm_and_both_matchers_are_refused(ros_context):
+    pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+
+    from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError
+
+    node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("profile", value="balanced")])
+    try:
+        assert node.engine.fuse_bm and not node.engine.fuse_sgbm
+        assert "fuse_bm true" in node.summary() and "StereoBM matches fused" in node.summary()
+    finally:
+        node.destroy_node()
+    node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("profile", value="balanced"),
+                                                                   Parameter("fuse_sgbm", value=True)])
+    try:
+        assert node.engine.fuse_sgbm and not node.engine.fuse_bm
+    finally:
+        node.destroy_node()
+    with pytest.raises(NodeConfigError, match="exclude each other"):
+        DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm", value=True),
+                                                                Parameter("fuse_bm", value=True)])

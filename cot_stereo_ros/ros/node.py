@@ -101,6 +101,9 @@ PARAMS: dict[str, _Spec] = {
     "fuse_sgbm_config": _Spec("a YAML file of confidence tests for fuse_sgbm, over config/train.yaml's proxy "
                               "section (e.g. {lr_tolerance: 0.0}: one SGBM run, OpenCV's own check only); "
                               "empty = the shipped tests", True),
+    "fuse_bm": _Spec("where OpenCV StereoBM's match passes its own checks (texture, uniqueness, left-right, "
+                     "speckles; config/fusion.yaml), it replaces the network's disparity; one cheap run per frame "
+                     "(profile balanced); excludes fuse_sgbm", True),
     "lr_blend": _Spec("with fill_inconsistent: weight of the right view's estimate where the two views agree "
                       "(0 = the left view's alone)", True, range=(0.0, 1.0)),
     "image_transport": _Spec("raw: sensor_msgs/Image on left|right/image_rect; compressed: "
@@ -321,7 +324,7 @@ class DisparityNode(Node):
         """``profile`` with the start-up overrides of the settings it sets (profiles.KEYS) on top."""
         p = self._param
         names = {"scale": "scale", "precision": "precision", "fill_inconsistent": "fill_inconsistent",
-                 "occlusion": "occlusion.method", "fuse_sgbm": "fuse_sgbm"}
+                 "occlusion": "occlusion.method", "fuse_sgbm": "fuse_sgbm", "fuse_bm": "fuse_bm"}
         explicit = {k: p(n) for k, n in names.items() if n in self._parameter_overrides}
         return resolve_profile(p("profile"), explicit, device=p("device"))
 
@@ -434,8 +437,8 @@ class DisparityNode(Node):
                                 threads=p("threads") or None, scale=1.0 if s["scale"] == "auto" else s["scale"],
                                 occlusion=s["occlusion"], onnx_path=p("onnx_path") or None,
                                 fill_inconsistent=s["fill_inconsistent"], lr_blend=p("lr_blend"),
-                                precision=s["precision"], fuse_sgbm=s["fuse_sgbm"],
-                                fusion=fusion)
+                                precision=s["precision"], fuse_sgbm=s["fuse_sgbm"], fuse_bm=s["fuse_bm"],
+                                fusion=fusion if s["fuse_sgbm"] else None)
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None
