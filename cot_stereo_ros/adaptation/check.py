@@ -1,4 +1,4 @@
-"""The held-out photometric check: is a network better or worse on pairs it did not train on?
+"""The held-out check: is a network better or worse on pairs it did not train on?
 
 With no ground truth, a disparity map is judged by how well it explains the images: the mean
 ``|L - warp(R, d)|`` (grey levels) over left pixels whose match lies inside the right image, the
