@@ -103,6 +103,8 @@ def bm_confident(left: np.ndarray, right: np.ndarray, cfg: BMConfig | None = Non
     """StereoBM disparity of the left view (float32, pixels; 0 where not confident) and the confident mask."""
     cfg = cfg or BMConfig.from_dict()
     left, right = _checked_pair(left, right, "StereoBM")
+    if _too_small(left, cfg.block_size):
+        return _none_confident(left)
     matcher = bm_matcher(left.shape[1], cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
                          texture_threshold=cfg.texture_threshold, speckle_size=cfg.speckle_size,
                          speckle_range=cfg.speckle_range, lr_tolerance=cfg.lr_tolerance)
@@ -110,6 +112,18 @@ def bm_confident(left: np.ndarray, right: np.ndarray, cfg: BMConfig | None = Non
     d = raw.astype(np.float32) / 16.0
     ok = (raw >= 0) & (d >= max(cfg.min_disparity, 0.0))
     return np.where(ok, d, 0.0).astype(np.float32), ok
+
+
+def _too_small(img: np.ndarray, block_size: int) -> bool:
+    """OpenCV's matchers refuse images no wider than their smallest range (16) or, StereoBM, no
+    taller than the block: such images simply have no confident match."""
+    h, w = img.shape[:2]
+    return w <= 16 or h <= block_size
+
+
+def _none_confident(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    h, w = img.shape[:2]
+    return np.zeros((h, w), np.float32), np.zeros((h, w), bool)
 
 
 def _checked_pair(left: np.ndarray, right: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray]:
@@ -136,6 +150,8 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
     ``reference(left, right) -> disparity`` is the network the ``agree_network`` test compares with."""
     cfg = cfg or ProxyConfig.from_dict()
     left, right = _checked_pair(left, right, "proxy labels")
+    if _too_small(left, cfg.block_size):
+        return _none_confident(left)
     h, w = left.shape[:2]
     matcher = sgbm_matcher(w, 3, cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
                            speckle_size=cfg.speckle_size, speckle_range=cfg.speckle_range)

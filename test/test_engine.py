@@ -318,3 +318,13 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
         StereoEngine(_Const(), fuse_bm=True, fusion={"num_disparities": 64})
     with pytest.raises(ValueError, match="odd block_size"):
         StereoEngine(_Const(), fuse_bm=True, fusion={"block_size": 8})
+
+
+@pytest.mark.parametrize("shape", [(8, 8), (5, 100), (7, 24), (100, 16)])
+def test_fusion_on_images_too_small_for_the_matchers_keeps_the_network(shape):
+    """OpenCV's matchers refuse tiny images; the fused engines then return the network's disparity."""
+    rng = np.random.default_rng(1)
+    left, right = (rng.integers(0, 255, (*shape, 3), dtype=np.uint8) for _ in range(2))
+    plain = StereoEngine(_Const(), occlusion="none").infer(left, right).disparity
+    for opts in ({"fuse_sgbm": True}, {"fuse_bm": True}):
+        np.testing.assert_array_equal(StereoEngine(_Const(), occlusion="none", **opts).infer(left, right).disparity, plain)
