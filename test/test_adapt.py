@@ -264,3 +264,22 @@ def test_a_folder_of_pairs_of_different_sizes_trains_with_a_fitting_crop(tmp_pat
     argv[argv.index("--crop") + 1: argv.index("--crop") + 3] = ["48", "160"]
     assert train_from_bag.cli(argv + ["--restart"]) == 0, capsys.readouterr().err
     assert "crop: 32x112 instead of 48x160: the smallest pair of the folder is 124x38" in capsys.readouterr().out
+
+
+def test_the_report_shows_the_check_against_the_confident_matches():
+    from cot_stereo_ros.adaptation.report import report_markdown
+
+    def score(l1, lr, proxy):
+        return {"photometric_l1_in_view": l1, "photometric_l1_non_occluded": l1, "occluded_fraction": lr,
+                "lr_failure_fraction": lr, "proxy_d1_percent": proxy, "pairs": 2}
+
+    report = {"bags": ["drive"], "topics": {}, "pairs": {"total": 8, "train": 6, "held_out": 2, "evaluated": 2},
+              "image_size": [64, 32], "init": "default", "steps": 5, "total_steps": 5, "interrupted": False,
+              "time_s": {"extract": 1.0, "train": 2.0, "total": 3.0}, "cache_reused": False, "checkpoint": "a.pt",
+              "check": {"verdict": "worse", "kept_starting_weights": True, "adapted_weights": "n.pt"},
+              "extraction": [], "before": score(9.0, 0.08, 2.18), "after": score(8.9, 0.07, 3.05)}
+    text = report_markdown(report)
+    assert "| D1 % against SGBM's confident matches | 2.18 | 3.05 |" in text
+    assert "worse on the held-out pairs" in text
+    report["after"] = score(8.9, 0.07, None)  # a network with no pixel scored against them: no row
+    assert "confident matches" not in report_markdown(report)
