@@ -21,7 +21,7 @@ check:
   lr_failure_tolerance: 0.02   # ... and the fraction of pixels failing the left-right check above the starting weights' by at most this
   proxy_tolerance: 0.5  # ... and the D1 (%) against the held-out pairs' SGBM proxy labels above both by at most this many
                         # points (null: not judged); the photometric figures alone passed a diverged network on a
-                        # hazy camera (docs/EXPERIMENTS.md, "Online adaptation")
+                        # hazy camera (docs/EXPERIMENTS.md, "the held-out check against SGBM's confident matches")
   max_failures: 5       # this many refused candidates in a row pause adaptation (adapt.reset or re-enabling resumes)
 seed: 0
 gil_switch_interval_s: 0.0005  # the process's thread switch interval while learning (Python's default 5 ms

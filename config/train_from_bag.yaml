@@ -26,7 +26,7 @@ safety:                 # never ship a worse network silently (--keep-worse over
                         # fraction (0.0: it must not rise); otherwise OUT/adapted.pt holds the starting weights
   proxy_tolerance: 0.5  # ... and the held-out D1 (%) against SGBM's confident matches (proxy labels of the held-out
                         # pairs) by at most this many points (null: not judged); it falls in every adaptation
-                        # measured (docs/EXPERIMENTS.md, "The held-out check against SGBM's confident matches")
+                        # measured (docs/EXPERIMENTS.md, "the held-out check against SGBM's confident matches")
 report:
   figure_pairs: 3       # held-out pairs shown in before_after.png
   eval_pairs: 20        # held-out pairs used for the photometric error (the first N)
