@@ -16,7 +16,9 @@ select:
   end_s: null
   rate_hz: 2.0          # keep at most this many pairs per second (null: all)
   min_change: 1.0       # skip pairs whose left image differs from the last kept one by less (grey levels)
-  max_pairs: 400        # stop extracting after this many pairs (null: no limit)
+  max_pairs: 400        # at most this many pairs (null: no limit) ...
+  spread: true          # ... spread over the whole time range: where rate_hz would give more, the rate is lowered
+                        # to fit (false: stop after the first max_pairs, the drive's first minutes)
 scale: 1.0              # resize the rectified pairs before caching (e.g. 0.5 for faster training)
 cache: null             # pair cache folder; null: $COT_STEREO_CACHE or ~/.cache/cot_stereo_ros/pairs
 init: default           # default (shipped weights) | scratch | a checkpoint path

@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"skip near-duplicate pairs (vehicle stopped): mean grey-level change below this "
                         f"(default: {D['select.min_change']}; config select.min_change)")
     g.add_argument("--max-pairs", type=int, default=None,
-                   help=f"extract at most this many pairs (default: {D['select.max_pairs']}; config select.max_pairs)")
+                   help=f"extract at most this many pairs, spread over the whole drive (default: {D['select.max_pairs']}; "
+                        "config select.max_pairs, select.spread)")
     g.add_argument("--scale", type=float, default=None,
                    help=f"resize pairs by this factor before training (default: {D['scale']}; config scale)")
     g = p.add_argument_group("cache")

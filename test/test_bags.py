@@ -353,10 +353,26 @@ def test_frame_selection(tmp_path):
     assert len(pairs) == 2
     pairs, _ = extract_pairs([p], ExtractOptions(min_change=0, max_pairs=2), **QUIET)
     assert len(pairs) == 2
+    assert [p_.index for p_ in pairs] == [0, 1]
     with pytest.raises(BagError, match="no image messages in the chosen time range .*the bag lasts 0.6 s"):
         extract_pairs([p], ExtractOptions(min_change=0, start_s=100.0), **QUIET)
     with pytest.raises(BagError, match="rectify must be one of"):
         ExtractOptions(rectify="sometimes").validate()
+
+
+def test_max_pairs_spread_over_the_whole_drive(tmp_path):
+    p = tmp_path / "long.bag"
+    write_drive(p, [FRAMES[i % len(FRAMES)] for i in range(20)], RIG, fmt="ros1", rate_hz=10.0)  # 1.9 s
+    first, _ = extract_pairs([p], ExtractOptions(min_change=0, max_pairs=4), **QUIET)
+    said = []
+    spread, _ = extract_pairs([p], ExtractOptions(min_change=0, max_pairs=4, spread=True), log=said.append)
+    stamps = [q.stamp_ns for q in spread]
+    assert len(spread) == 4 and (stamps[-1] - stamps[0]) / 1e9 > 1.2  # over the drive, not its first 0.3 s
+    assert ([q.stamp_ns for q in first][-1] - first[0].stamp_ns) / 1e9 < 0.35
+    assert any("so that they span the whole time range" in m for m in said)
+    few, _ = extract_pairs([p], ExtractOptions(min_change=0, max_pairs=40, spread=True, rate_hz=4.0), **QUIET)
+    plain, _ = extract_pairs([p], ExtractOptions(min_change=0, max_pairs=40, rate_hz=4.0), **QUIET)
+    assert [q.stamp_ns for q in few] == [q.stamp_ns for q in plain] and len(few) == 7  # 4 Hz fits: it stands
 
 
 # ------------------------------------------------------------------ cache

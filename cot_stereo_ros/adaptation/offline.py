@@ -76,7 +76,8 @@ def extract_options(cfg: dict[str, Any]):
         left=t["left"], right=t["right"], left_info=t["left_info"], right_info=t["right_info"],
         sync=s["mode"], tolerance_s=float(s["tolerance_s"]), queue_size=int(s["queue_size"]),
         rectify=cfg["rectify"], start_s=sel["start_s"], end_s=sel["end_s"], rate_hz=sel["rate_hz"],
-        min_change=float(sel["min_change"]), max_pairs=sel["max_pairs"], scale=float(cfg["scale"]),
+        min_change=float(sel["min_change"]), max_pairs=sel["max_pairs"], spread=bool(sel["spread"]),
+        scale=float(cfg["scale"]),
     )
 
 

@@ -316,6 +316,7 @@ class ExtractOptions:
     rate_hz: float | None = None
     min_change: float = 1.0  # near-duplicate threshold, grey levels (0 keeps all)
     max_pairs: int | None = None
+    spread: bool = False  # with max_pairs: lower the rate so that the pairs span the whole time range
     scale: float = 1.0  # resize the (rectified) pairs, e.g. 0.5 for faster training
 
     def validate(self) -> None:
@@ -436,6 +437,25 @@ class BagSource:
             raise BagError(f"empty time range: --end {o.end_s} s is not after --start {o.start_s} s")
         return start, end
 
+    def _selection_rate(self, start: int | None, end: int | None) -> float | None:
+        """The selector's rate: ``rate_hz``, or with ``spread`` lower where the time range at that
+        rate (or at the camera's, without one) would give more than ``max_pairs``: the pairs kept
+        then span the whole drive instead of its first minutes."""
+        o = self.opts
+        t0, t1 = int(self.reader.start_time), int(self.reader.end_time)
+        window_s = ((end if end is not None else t1) - (start if start is not None else t0)) / 1e9
+        if not (o.spread and o.max_pairs and window_s > 0):
+            return o.rate_hz
+        camera_hz = sum(int(c.msgcount) for c in self._conns(self.topics.left)) / max((t1 - t0) / 1e9, 1e-9)
+        rate = min(o.rate_hz, camera_hz) if o.rate_hz else camera_hz
+        if rate * window_s <= o.max_pairs:
+            return o.rate_hz
+        spread = o.max_pairs / window_s
+        self.log(f"frame selection: {window_s:.0f} s at {rate:.3g} Hz would give about {rate * window_s:.0f} pairs, "
+                 f"more than max_pairs {o.max_pairs}: keeping at most {spread:.3g} Hz so that they span the whole "
+                 "time range (select.spread)")
+        return spread
+
     def _decode(self, msg: Any, topic: str) -> np.ndarray | None:
         try:
             return decode_any(msg)
@@ -518,7 +538,7 @@ class BagSource:
                 side_of[id(c)] = side
         conns = [c for c in self.reader.connections if id(c) in side_of]
         start, end = self._time_window()
-        selector = FrameSelector(o.rate_hz, o.min_change, max_pairs=o.max_pairs)
+        selector = FrameSelector(self._selection_rate(start, end), o.min_change, max_pairs=o.max_pairs)
         pairer = Pairer(o.sync, o.tolerance_s, o.queue_size)
         rep.pairing, rep.selection = pairer.report, selector.report
         infos = self._first_infos()
