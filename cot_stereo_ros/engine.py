@@ -233,6 +233,7 @@ class StereoEngine:
         if fuse_sgbm and fuse_bm:
             raise ValueError("fuse_sgbm and fuse_bm exclude each other: fuse one matcher's confident matches")
         self.fuse_sgbm, self.fuse_bm, self.fusion = fuse_sgbm, fuse_bm, None
+        self.fused_share: float | None = None  # share of the last output's pixels taken from the classical matcher
         if fuse_bm:
             from .confident import BMConfig
 
@@ -382,18 +383,21 @@ class StereoEngine:
             if occ_np is not None:
                 occ_np = np.clip(_resize_batch(occ_np, w, h, cv2.INTER_LINEAR), 0.0, 1.0)
         if self.fuse_sgbm or self.fuse_bm:
-            disp_np = np.stack([self._fused(d, lf, rf) for d, lf, rf in zip(disp_np, *full)])
+            fused = [self._fused(d, lf, rf) for d, lf, rf in zip(disp_np, *full)]
+            disp_np = np.stack([d for d, _ in fused])
+            self.fused_share = float(np.mean([share for _, share in fused]))
         if not batched:
             disp_np = disp_np[0]
             occ_np = occ_np[0] if occ_np is not None else None
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
 
-    def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """``disp`` with the classical matcher's confident matches in their place (``fuse_sgbm`` / ``fuse_bm``)."""
+    def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, float]:
+        """``disp`` with the classical matcher's confident matches in their place (``fuse_sgbm`` /
+        ``fuse_bm``), and the share of pixels they took."""
         from .confident import bm_confident, proxy_labels
 
         matched, confident = (bm_confident if self.fuse_bm else proxy_labels)(left, right, self.fusion)
-        return np.where(confident, matched, disp).astype(np.float32, copy=False)
+        return np.where(confident, matched, disp).astype(np.float32, copy=False), float(confident.mean())
 
 
 def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:

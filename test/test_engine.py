@@ -312,6 +312,7 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
     truth = s.disp_left
     assert disparity_metrics(fused, truth, s.valid)["d1_all"] < disparity_metrics(plain, truth, s.valid)["d1_all"]
     assert "confident StereoBM matches fused" in engine.describe()
+    assert engine.fused_share == pytest.approx(confident.mean())
     with pytest.raises(ValueError, match="exclude each other"):
         StereoEngine(_Const(), fuse_sgbm=True, fuse_bm=True)
     with pytest.raises(ValueError, match="unknown StereoBM key"):

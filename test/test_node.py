@@ -527,6 +527,17 @@ def test_diagnostics_report_rates_latency_and_drops(harness):
     assert {"output rate (Hz)", "latency mean (ms)", "dropped busy, latest wins (total)",
             "dropped unmatched (total)", "left image rate (Hz)"} <= keys
     assert h.node.summary().startswith("disparity_node ready: model fake engine")
+    assert not any("matches fused" in k for k in keys)  # no fusion, no such line
+
+
+def test_diagnostics_report_the_share_of_fused_classical_matches(harness):
+    engine = FakeEngine()
+    engine.fuse_sgbm, engine.fuse_bm, engine.fused_share = False, True, 0.31
+    h = harness(engine, listen=("disparity",), params={"diagnostics_period": 0.2})
+    h.publish(1 * SEC, *textured_pair())
+    wait_for(lambda: any(s.values for d in h.diagnostics for s in d.status), 10, "diagnostics")
+    values = {kv.key: kv.value for d in h.diagnostics for s in d.status for kv in s.values}
+    assert values["StereoBM matches fused (share of the last frame's pixels)"] == "0.31"
 
 
 # --- the real engine, with a checkpoint trained here ---------------------------------------------
