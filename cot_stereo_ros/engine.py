@@ -204,15 +204,17 @@ class StereoEngine:
     section), it replaces the network's disparity (the occlusion map stays the network's). On the
     real development set this lowers D1 by 13-23 % per group, at the cost of two SGBM runs per pair
     (docs/BENCHMARKS.md). ``fuse_bm``: the same with OpenCV StereoBM's confident matches (one run
-    with its own checks, about a third of SGBM's time; ``fusion`` = overrides of
-    config/fusion.yaml's ``bm`` section); fewer pixels, less gain. At most one of the two.
+    with its own checks, about a third of SGBM's time; ``bm_fusion`` = overrides of
+    config/fusion.yaml's ``bm`` section); fewer pixels, less gain. Both: SGBM's matches first,
+    StereoBM's where SGBM is not confident.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
                  device: str = "cpu", threads: int | None = None, scale: float = 1.0,
                  occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
                  fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto",
-                 fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None, fuse_bm: bool = False) -> None:
+                 fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None, fuse_bm: bool = False,
+                 bm_fusion: Mapping[str, Any] | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -230,20 +232,18 @@ class StereoEngine:
         for name, value in (("fuse_sgbm", fuse_sgbm), ("fuse_bm", fuse_bm)):
             if not isinstance(value, bool):
                 raise ValueError(f"{name} must be True or False, got {value!r}")
-        if fuse_sgbm and fuse_bm:
-            raise ValueError("fuse_sgbm and fuse_bm exclude each other: fuse one matcher's confident matches")
-        self.fuse_sgbm, self.fuse_bm, self.fusion = fuse_sgbm, fuse_bm, None
-        self.fused_share: float | None = None  # share of the last output's pixels taken from the classical matcher
-        if fuse_bm:
-            from .confident import BMConfig
-
-            self.fusion = BMConfig.from_dict(fusion)  # ProxyError: a ValueError
-        elif fuse_sgbm or fusion is not None:
+        self.fuse_sgbm, self.fuse_bm, self.fusion, self.bm_fusion = fuse_sgbm, fuse_bm, None, None
+        self.fused_share: float | None = None  # share of the last output's pixels taken from the classical matchers
+        if fuse_sgbm or fusion is not None:
             from .confident import ProxyConfig
 
-            self.fusion = ProxyConfig.from_dict(fusion)
+            self.fusion = ProxyConfig.from_dict(fusion)  # ProxyError: a ValueError
             if self.fusion.agree_network is not None:
                 raise ValueError("fusion: agree_network compares SGBM with the network it would replace; leave it null")
+        if fuse_bm or bm_fusion is not None:
+            from .confident import BMConfig
+
+            self.bm_fusion = BMConfig.from_dict(bm_fusion)
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
         self.precision = _resolve_precision(precision, backend, self.device)  # "fp32" | "bf16" | "fp16"
@@ -301,8 +301,8 @@ class StereoEngine:
         amp = f" {self.precision}" if self.precision != "fp32" else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
-        fuse = ("; confident SGBM matches fused" if self.fuse_sgbm else
-                "; confident StereoBM matches fused" if self.fuse_bm else "")
+        matchers = " and ".join(m for m, on in (("SGBM", self.fuse_sgbm), ("StereoBM", self.fuse_bm)) if on)
+        fuse = f"; confident {matchers} matches fused" if matchers else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")
@@ -392,12 +392,16 @@ class StereoEngine:
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
 
     def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, float]:
-        """``disp`` with the classical matcher's confident matches in their place (``fuse_sgbm`` /
-        ``fuse_bm``), and the share of pixels they took."""
+        """``disp`` with the classical matchers' confident matches in their place (``fuse_sgbm``
+        first, then ``fuse_bm`` where SGBM is not confident), and the share of pixels they took."""
         from .confident import bm_confident, proxy_labels
 
-        matched, confident = (bm_confident if self.fuse_bm else proxy_labels)(left, right, self.fusion)
-        return np.where(confident, matched, disp).astype(np.float32, copy=False), float(confident.mean())
+        out, taken = disp, np.zeros(disp.shape, bool)
+        for on, match, cfg in ((self.fuse_bm, bm_confident, self.bm_fusion), (self.fuse_sgbm, proxy_labels, self.fusion)):
+            if on:  # StereoBM first, so that SGBM's matches overwrite it where both are confident
+                matched, confident = match(left, right, cfg)
+                out, taken = np.where(confident, matched, out), taken | confident
+        return out.astype(np.float32, copy=False), float(taken.mean())
 
 
 def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:

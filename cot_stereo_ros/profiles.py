@@ -106,7 +106,7 @@ def resolve_profile(profile: str, explicit: Mapping[str, Any] | None = None, dev
         if settings.get(k) != v:
             reasons.append(f"{k} {v} given explicitly")
         settings[k] = v
-    for on, other in (("fuse_sgbm", "fuse_bm"), ("fuse_bm", "fuse_sgbm")):  # one matcher is fused at a time
+    for on, other in (("fuse_sgbm", "fuse_bm"), ("fuse_bm", "fuse_sgbm")):  # an explicit matcher replaces the profile's
         if given.get(on) is True and other not in given and settings[other]:
             settings[other] = False
             reasons.append(f"{other} false: {on} given")

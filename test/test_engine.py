@@ -296,7 +296,7 @@ def test_fuse_sgbm_puts_the_confident_sgbm_matches_in_place_of_the_network():
 
 
 def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
-    from cot_stereo_ros.confident import BMConfig, bm_confident
+    from cot_stereo_ros.confident import BMConfig, bm_confident, proxy_labels
     from cot_stereo_ros.metrics import disparity_metrics
     from cot_stereo_ros.synthetic.scenes import render_pair
 
@@ -313,12 +313,18 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
     assert disparity_metrics(fused, truth, s.valid)["d1_all"] < disparity_metrics(plain, truth, s.valid)["d1_all"]
     assert "confident StereoBM matches fused" in engine.describe()
     assert engine.fused_share == pytest.approx(confident.mean())
-    with pytest.raises(ValueError, match="exclude each other"):
-        StereoEngine(_Const(), fuse_sgbm=True, fuse_bm=True)
     with pytest.raises(ValueError, match="unknown StereoBM key"):
-        StereoEngine(_Const(), fuse_bm=True, fusion={"num_disparities": 64})
+        StereoEngine(_Const(), fuse_bm=True, bm_fusion={"num_disparities": 64})
     with pytest.raises(ValueError, match="odd block_size"):
-        StereoEngine(_Const(), fuse_bm=True, fusion={"block_size": 8})
+        StereoEngine(_Const(), fuse_bm=True, bm_fusion={"block_size": 8})
+    both = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fuse_bm=True)  # SGBM first, StereoBM elsewhere
+    union = both.infer(s.left, s.right).disparity
+    sgbm, sure = proxy_labels(s.left, s.right)
+    assert np.array_equal(union[sure], sgbm[sure])
+    assert np.array_equal(union[confident & ~sure], bm[confident & ~sure])
+    assert np.array_equal(union[~confident & ~sure], plain[~confident & ~sure])
+    assert both.fused_share == pytest.approx((confident | sure).mean())
+    assert "confident SGBM and StereoBM matches fused" in both.describe()
 
 
 @pytest.mark.parametrize("shape", [(8, 8), (5, 100), (7, 24), (100, 16)])

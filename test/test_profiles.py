@@ -38,12 +38,12 @@ def test_explicit_settings_override_the_profile():
     assert resolve_profile("realtime", device="cuda:0").settings["precision"] == "fp16"
 
 
-def test_one_matcher_is_fused_at_a_time():
+def test_an_explicit_matcher_replaces_the_profiles():
     r = resolve_profile("balanced", {"fuse_sgbm": True})  # SGBM asked for: the profile's StereoBM gives way
     assert r.settings["fuse_sgbm"] and not r.settings["fuse_bm"] and any("fuse_bm false" in x for x in r.reasons)
     r = resolve_profile("accurate", {"fuse_bm": True})
     assert r.settings["fuse_bm"] and not r.settings["fuse_sgbm"]
-    r = resolve_profile("accurate", {"fuse_bm": True, "fuse_sgbm": True})  # both given: the engine refuses it
+    r = resolve_profile("accurate", {"fuse_bm": True, "fuse_sgbm": True})  # both given: both (SGBM first)
     assert r.settings["fuse_bm"] and r.settings["fuse_sgbm"]
 
 
@@ -127,11 +127,11 @@ def test_node_fuse_sgbm_config_reaches_the_engine_and_bad_keys_are_named(ros_con
                                                                           value=str(tmp_path / "none.yaml"))])
 
 
-def test_node_balanced_profile_fuses_stereobm_and_both_matchers_are_refused(ros_context):
+def test_node_balanced_profile_fuses_stereobm_and_an_explicit_matcher_replaces_it(ros_context):
     pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
 
-    from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError
+    from cot_stereo_ros.ros.node import DisparityNode
 
     node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("profile", value="balanced")])
     try:
@@ -145,6 +145,10 @@ def test_node_balanced_profile_fuses_stereobm_and_both_matchers_are_refused(ros_
         assert node.engine.fuse_sgbm and not node.engine.fuse_bm
     finally:
         node.destroy_node()
-    with pytest.raises(NodeConfigError, match="exclude each other"):
-        DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm", value=True),
-                                                                Parameter("fuse_bm", value=True)])
+    node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm", value=True),
+                                                                   Parameter("fuse_bm", value=True)])
+    try:  # both given: SGBM's matches, and StereoBM's where SGBM is not confident
+        assert node.engine.fuse_sgbm and node.engine.fuse_bm
+        assert "SGBM and StereoBM matches fused" in node.summary()
+    finally:
+        node.destroy_node()

@@ -103,7 +103,7 @@ PARAMS: dict[str, _Spec] = {
                               "empty = the shipped tests", True),
     "fuse_bm": _Spec("where OpenCV StereoBM's match passes its own checks (texture, uniqueness, left-right, "
                      "speckles; config/fusion.yaml), it replaces the network's disparity; one cheap run per frame "
-                     "(profile balanced); excludes fuse_sgbm", True),
+                     "(profile balanced); with fuse_sgbm too, StereoBM's matches where SGBM is not confident", True),
     "lr_blend": _Spec("with fill_inconsistent: weight of the right view's estimate where the two views agree "
                       "(0 = the left view's alone)", True, range=(0.0, 1.0)),
     "image_transport": _Spec("raw: sensor_msgs/Image on left|right/image_rect; compressed: "
