@@ -138,6 +138,8 @@ def _configs(args) -> list[tuple[str, dict]]:
                                            "fill": True, "fuse": True, **sc, **pc}))  # disparity_node's defaults
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
                                            "fill": True, "fuse_bm": True, **sc, **pc}))  # profile balanced's fusion
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
+                                           "fill": True, "fuse": True, "fuse_bm": True, **sc, **pc}))  # both fusions
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                            "fuse_bm": True, **sc, **pc}))  # one view + StereoBM fusion
                         for fo in args.fusion_options:  # other confidence tests for the fusion
