@@ -1,4 +1,4 @@
-"""What the bag CLIs share: one-line user errors with a non-zero exit, never a traceback.
+"""What the CLIs share: one-line user errors with a non-zero exit, never a traceback; the fusion flags.
 
 A user error is any ``ValueError`` raised by this package's modules (each module's own error
 class: BagError, CacheError, ConfigError, TrainError, CheckpointError, ...) or an ``OSError``
@@ -6,6 +6,7 @@ from the environment (disk full, permissions). Anything else is a bug and keeps 
 """
 from __future__ import annotations
 
+import argparse
 import errno
 import sys
 from typing import Callable, Sequence
@@ -13,6 +14,18 @@ from typing import Callable, Sequence
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 MAX_ERROR_CHARS = 300  # an error line stays one readable line, whatever the input held
+
+
+def add_fusion_flags(p: argparse.ArgumentParser, sgbm_default: str) -> None:
+    """``--[no-]fuse-sgbm`` and ``--[no-]fuse-bm`` (the engine's ``fuse_sgbm`` / ``fuse_bm``; None
+    when not given, so a profile's value stands); ``sgbm_default`` is what the help says without."""
+    p.add_argument("--fuse-sgbm", action=argparse.BooleanOptionalAction, default=None,
+                   help="replace the network's disparity by OpenCV SGBM's where SGBM's match passes the proxy "
+                        f"labels' confidence tests (disparity_node's accurate profile; default {sgbm_default}, or the "
+                        "profile's)")
+    p.add_argument("--fuse-bm", action=argparse.BooleanOptionalAction, default=None,
+                   help="the same with OpenCV StereoBM's confident matches (one cheap run; with --fuse-sgbm, where "
+                        "SGBM is not confident; disparity_node's balanced profile; default off, or the profile's)")
 
 
 def printable_line(text: str, limit: int = MAX_ERROR_CHARS) -> str:

@@ -22,8 +22,7 @@ left-right and speckle checks, about a third of SGBM's time at 1242x375.
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -141,7 +140,7 @@ def fit_to_width(cfg: ProxyConfig, width: int) -> ProxyConfig:
     """``cfg`` with SGBM's range cut to half an image ``width`` wide (a multiple of 16, at least
     16): a range near the width leaves the left columns of a small image without any match."""
     fit = max(16, min(cfg.num_disp, width // 2) // 16 * 16)
-    return cfg if fit == cfg.num_disp else dataclasses.replace(cfg, num_disp=fit)
+    return cfg if fit == cfg.num_disp else replace(cfg, num_disp=fit)
 
 
 def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = None,

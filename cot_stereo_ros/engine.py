@@ -301,11 +301,15 @@ class StereoEngine:
         amp = f" {self.precision}" if self.precision != "fp32" else ""
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
-        matchers = " and ".join(m for m, on in (("SGBM", self.fuse_sgbm), ("StereoBM", self.fuse_bm)) if on)
-        fuse = f"; confident {matchers} matches fused" if matchers else ""
+        fuse = f"; confident {self.fused_matchers} matches fused" if self.fused_matchers else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")
+
+    @property
+    def fused_matchers(self) -> str:
+        """The classical matchers fused into the output, for people ("SGBM and StereoBM"; "" if none)."""
+        return " and ".join(m for m, on in (("SGBM", self.fuse_sgbm), ("StereoBM", self.fuse_bm)) if on)
 
     # -- weights (online adaptation) ---------------------------------------------------------------
     def exclusive(self) -> threading.Lock:

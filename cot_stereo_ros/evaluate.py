@@ -26,7 +26,7 @@ import numpy as np
 
 from cot_stereo_ros.baselines import BASELINES
 from cot_stereo_ros.choices import PRECISIONS
-from cot_stereo_ros.cli_common import run_cli
+from cot_stereo_ros.cli_common import add_fusion_flags, run_cli
 from cot_stereo_ros.datasets.readers import StereoPair, open_folder
 from cot_stereo_ros.fileio import atomic_write
 from cot_stereo_ros.metrics import combine, disparity_metrics, kitti_fill, occlusion_metrics
@@ -77,12 +77,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fill-inconsistent", action="store_true", default=None,
                    help="fill pixels that fail the left-right check with their background neighbour, to score "
                         "what disparity_node publishes by default (off: the network alone)")
-    p.add_argument("--fuse-sgbm", action=argparse.BooleanOptionalAction, default=None,
-                   help="replace the network's disparity by OpenCV SGBM's where SGBM's match passes the proxy "
-                        "labels' confidence tests (disparity_node's accurate profile; default off, or the profile's)")
-    p.add_argument("--fuse-bm", action=argparse.BooleanOptionalAction, default=None,
-                   help="the same with OpenCV StereoBM's confident matches (one cheap run; disparity_node's balanced "
-                        "profile; default off, or the profile's)")
+    add_fusion_flags(p, sgbm_default="off")
     p.add_argument("--lr-blend", type=float, default=None,
                    help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
                         "(default: the engine's, as in disparity_node; 0 = the left view's alone)")

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from cot_stereo_ros.choices import PRECISIONS
-from cot_stereo_ros.cli_common import run_cli
+from cot_stereo_ros.cli_common import add_fusion_flags, run_cli
 from cot_stereo_ros.profiles import PROFILES, resolve_profile
 
 
@@ -67,12 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fill-inconsistent", action=argparse.BooleanOptionalAction, default=None,
                    help="fill pixels that fail the left-right check with their background neighbour (default on, "
                         "as in disparity_node, or the profile's)")
-    p.add_argument("--fuse-sgbm", action=argparse.BooleanOptionalAction, default=None,
-                   help="replace the network's disparity by OpenCV SGBM's where SGBM is confident (default on, as "
-                        "in disparity_node, or the profile's)")
-    p.add_argument("--fuse-bm", action=argparse.BooleanOptionalAction, default=None,
-                   help="the same with OpenCV StereoBM's confident matches (one cheap run; default off, on in the "
-                        "balanced profile)")
+    add_fusion_flags(p, sgbm_default="on, as in disparity_node")
     p.add_argument("--lr-blend", type=float, default=None,
                    help="with --fill-inconsistent: weight of the right view's estimate where the views agree "
                         "(default: as in disparity_node)")

@@ -532,7 +532,7 @@ def test_diagnostics_report_rates_latency_and_drops(harness):
 
 def test_diagnostics_report_the_share_of_fused_classical_matches(harness):
     engine = FakeEngine()
-    engine.fuse_sgbm, engine.fuse_bm, engine.fused_share = False, True, 0.31
+    engine.fused_matchers, engine.fused_share = "StereoBM", 0.31  # what StereoEngine(fuse_bm=True) reports
     h = harness(engine, listen=("disparity",), params={"diagnostics_period": 0.2})
     h.publish(1 * SEC, *textured_pair())
     wait_for(lambda: any(s.values for d in h.diagnostics for s in d.status), 10, "diagnostics")

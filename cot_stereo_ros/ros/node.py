@@ -738,10 +738,10 @@ class DisparityNode(Node):
             "frames without camera_info (total)": str(cur["no_camera_info"]),
             "model": str(getattr(self.engine, "model_name", type(self.engine).__name__)),
         }
-        share = getattr(self.engine, "fused_share", None)
-        if getattr(self.engine, "fuse_sgbm", False) or getattr(self.engine, "fuse_bm", False):
-            matcher = "SGBM" if getattr(self.engine, "fuse_sgbm", False) else "StereoBM"
-            values[f"{matcher} matches fused (share of the last frame's pixels)"] = (
+        matchers = getattr(self.engine, "fused_matchers", "")
+        if matchers:
+            share = getattr(self.engine, "fused_share", None)
+            values[f"{matchers} matches fused (share of the last frame's pixels)"] = (
                 f"{share:.2f}" if share is not None else "n/a")
         learner = self._learner
         if learner is not None:
