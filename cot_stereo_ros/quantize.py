@@ -2,22 +2,28 @@
 
 ``python -m cot_stereo_ros.quantize --size H W [--checkpoint PT] [--calibration FOLDER ...] --out
 model_int8.onnx`` exports the checkpoint for one input size (:func:`cot_stereo_ros.onnx_export.export_onnx`)
-and quantises it: QDQ format, int8 weights per output channel, uint8 activations calibrated
-(min/max) on a few hundred pairs: rectified pairs of ``--calibration`` folders (images only) and
-synthetic scenes rendered at that size. Only the **convolutions** are quantised; everything
-else (the cost volume's correlation, soft-argmin, the disparity upsampling, the normalisation)
-stays float32. On CPUs without VNNI (AVX2 only) the weights use 7 bits (``reduce_range``), as ONNX
-Runtime advises: its AVX2 u8s8 kernel can saturate with full-range weights.
+and quantises it: QDQ format, int8 weights per output channel, uint8 activations calibrated on
+a few hundred pairs (rectified pairs of ``--calibration`` folders, images only, and synthetic
+scenes rendered at that size), each activation's range cut to its 0.01-99.99 percentiles of the
+calibration set (min/max gave twice the error against float32 on the real set:
+docs/EXPERIMENTS.md, "INT8"). Only the **convolutions** are quantised, and not all of them: the
+first (it sees the raw image, with the normalisation folded into its weights) and the heads
+whose outputs are disparities, offsets or upsampling weights (``FLOAT_HEADS``) stay float32, as
+does everything else (the cost volume's correlation, soft-argmin, the disparity upsampling).
+On CPUs without VNNI (AVX2 only) the weights use 7 bits (``reduce_range``), as ONNX Runtime
+advises: its AVX2 u8s8 kernel can saturate with full-range weights.
 
 The engine serves the result with ``backend="onnxruntime", precision="int8"``: given as
 ``onnx_path`` (or as the checkpoint), or built on first use per input size from synthetic
 calibration scenes and kept in a cache folder (``$COT_STEREO_CACHE/onnx`` or
-``~/.cache/cot_stereo_ros/onnx``), keyed by the checkpoint's content and the size.
+``~/.cache/cot_stereo_ros/onnx``), keyed by the checkpoint's content, the size and the recipe (``RECIPE``).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import io
 import logging
 import os
 import sys
@@ -31,6 +37,9 @@ from cot_stereo_ros.cli_common import run_cli
 
 CALIBRATION_SYNTHETIC = 16  # synthetic scenes in a default calibration set
 QUANTISED_OPS = ("Conv",)
+CALIBRATION_PERCENTILE = 99.99  # activation ranges: this percentile of the calibration set (and 100 minus it)
+FLOAT_HEADS = ("ctx_out", "vctx_out", "ref_out", "up_mask")  # the fast backbone's output convolutions
+RECIPE = 2  # the quantisation recipe above; part of the cache key, so that graphs of an older recipe are rebuilt
 
 
 class QuantizeError(ValueError):
@@ -72,12 +81,22 @@ def folder_pairs(folders: Sequence[str | Path], height: int, width: int, limit: 
 
 
 class _Reader:
-    """ONNX Runtime's CalibrationDataReader over (left, right) uint8 pairs, padded as the engine pads."""
+    """ONNX Runtime's CalibrationDataReader over (left, right) uint8 pairs, padded as the engine pads.
 
-    def __init__(self, pairs: Iterable[tuple], hp: int, wp: int) -> None:
-        self._it = iter(pairs)
+    Served one pair per ``set_range`` window: the percentile calibration keeps every activation of
+    a window in memory, so one pair at a time bounds it (the histograms are merged between windows)."""
+
+    def __init__(self, pairs: Sequence[tuple], hp: int, wp: int) -> None:
+        self._pairs = pairs
         self.hp, self.wp = hp, wp
+        self._next, self._end = 0, len(pairs)
         self.count = 0
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def set_range(self, start_index: int, end_index: int) -> None:
+        self._next, self._end = start_index, min(end_index, len(self._pairs))
 
     def _tensor(self, img: np.ndarray) -> np.ndarray:
         x = img.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
@@ -85,18 +104,18 @@ class _Reader:
         return np.pad(x, ((0, 0), (0, 0), (0, self.hp - h), (0, self.wp - w)), mode="edge")
 
     def get_next(self) -> dict[str, np.ndarray] | None:
-        item = next(self._it, None)
-        if item is None:
+        if self._next >= self._end:
             return None
-        left, right = item
+        left, right = self._pairs[self._next]
+        self._next += 1
         if left.shape[0] > self.hp or left.shape[1] > self.wp:
             raise QuantizeError(f"calibration pair of {left.shape[1]}x{left.shape[0]} exceeds the export size "
                                 f"{self.wp}x{self.hp}")
         self.count += 1
         return {"left": self._tensor(left), "right": self._tensor(right)}
 
-    def rewind(self) -> None:  # part of the reader protocol; one pass is all static min/max calibration needs
-        pass
+    def rewind(self) -> None:
+        self._next, self._end = 0, len(self._pairs)
 
 
 def quantize_model(checkpoint: Any, out: str | Path, height: int, width: int, pairs: Iterable[tuple],
@@ -110,15 +129,11 @@ def quantize_model(checkpoint: Any, out: str | Path, height: int, width: int, pa
     from cot_stereo_ros.onnx_export import export_onnx
     from cot_stereo_ros.fileio import atomic_write
 
-    import itertools
-
     if height <= 0 or width <= 0:
         raise QuantizeError(f"size must be positive, got {height}x{width}")
-    it = iter(pairs)
-    first = next(it, None)
-    if first is None:
+    pairs = list(pairs)
+    if not pairs:
         raise QuantizeError("no calibration pairs: give --calibration folders or leave the synthetic scenes on")
-    pairs = itertools.chain([first], it)
     vnni = has_vnni() if vnni is None else vnni
     with tempfile.TemporaryDirectory(prefix="cot_stereo_quant_") as tmp:
         fp32 = export_onnx(checkpoint, Path(tmp) / "fp32.onnx", height, width)
@@ -127,19 +142,48 @@ def quantize_model(checkpoint: Any, out: str | Path, height: int, width: int, pa
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(fp32), str(prepared), skip_symbolic_shape=True)
         reader = _Reader(pairs, hp, wp)
+        keep = float_convs(onnx.load(str(prepared)))
         q = Path(tmp) / "int8.onnx"
-        quantize_static(str(prepared), str(q), reader, quant_format=QuantFormat.QDQ, per_channel=True,
-                        reduce_range=not vnni, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=list(QUANTISED_OPS), calibrate_method=CalibrationMethod.MinMax)
+        with contextlib.redirect_stdout(io.StringIO()):  # the calibrator prints a line per window
+            quantize_static(str(prepared), str(q), reader, quant_format=QuantFormat.QDQ, per_channel=True,
+                            reduce_range=not vnni, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            op_types_to_quantize=list(QUANTISED_OPS), nodes_to_exclude=keep,
+                            calibrate_method=CalibrationMethod.Percentile,
+                            extra_options={"CalibPercentile": CALIBRATION_PERCENTILE,
+                                           "CalibStridedMinMax": 1})  # (ONNX Runtime windows any calibrator so)
         proto = onnx.load(str(q))
         del proto.metadata_props[:]
         for k, v in {**meta, "precision": "int8", "calibration_pairs": str(reader.count),
-                     "reduce_range": str(not vnni)}.items():
+                     "reduce_range": str(not vnni), "recipe": str(RECIPE),
+                     "float_convs": ",".join(keep)}.items():
             entry = proto.metadata_props.add()
             entry.key, entry.value = k, v
         with atomic_write(Path(out)) as f:
             f.write(proto.SerializeToString())
     return Path(out)
+
+
+def float_convs(graph_model: Any) -> list[str]:
+    """Names of the convolutions that stay float32: the first layer (no convolution upstream of it:
+    it sees the raw image, with the input normalisation folded into its weights) and the
+    ``FLOAT_HEADS``, named by their weights."""
+    g = graph_model.graph
+    producer = {o: n for n in g.node for o in n.output}
+
+    def after_a_conv(tensor: str) -> bool:
+        todo, seen = [tensor], set()
+        while todo:
+            node = producer.get(todo.pop())
+            if node is None or id(node) in seen:
+                continue
+            if node.op_type == "Conv":
+                return True
+            seen.add(id(node))
+            todo.extend(node.input)
+        return False
+
+    return [n.name for n in g.node if n.op_type == "Conv"
+            and (n.input[1].split(".")[0] in FLOAT_HEADS or not after_a_conv(n.input[0]))]
 
 
 def cache_dir() -> Path:
@@ -151,7 +195,7 @@ def cached_model(checkpoint_path: Path, height: int, width: int, vnni: bool | No
     """The cached int8 graph of a checkpoint for this padded size, built (synthetic calibration) if missing."""
     vnni = has_vnni() if vnni is None else vnni
     digest = hashlib.sha256(Path(checkpoint_path).read_bytes()).hexdigest()[:16]
-    path = cache_dir() / f"{digest}_{height}x{width}_int8{'' if vnni else '_rr'}.onnx"
+    path = cache_dir() / f"{digest}_{height}x{width}_int8r{RECIPE}{'' if vnni else '_rr'}.onnx"
     if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
         quantize_model(checkpoint_path, path, height, width, synthetic_pairs(height, width), vnni)

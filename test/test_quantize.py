@@ -35,6 +35,21 @@ def test_int8_output_is_close_to_fp32(int8_model):
     assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops
 
 
+def test_first_layer_and_heads_stay_float(int8_model):
+    import onnx
+
+    graph = onnx.load(str(int8_model)).graph
+    producer = {o: n for n in graph.node for o in n.output}
+    quantised = {n.name: n.input[1] in producer and producer[n.input[1]].op_type == "DequantizeLinear"
+                 for n in graph.node if n.op_type == "Conv"}
+    meta = {p.key: p.value for p in onnx.load(str(int8_model)).metadata_props}
+    kept = meta["float_convs"].split(",")
+    # the stem (the only convolution with no convolution upstream) and the three output heads of the fast backbone
+    assert len(kept) == 4 and {"/ctx_out/Conv", "/ref_out/Conv"} <= set(kept), kept
+    assert not any(quantised[k] for k in kept)
+    assert sum(quantised.values()) == len(quantised) - len(kept) > 20
+
+
 def test_int8_needs_onnxruntime_and_calibration():
     with pytest.raises(ValueError, match="precision int8 needs backend='onnxruntime'"):
         StereoEngine(precision="int8")
