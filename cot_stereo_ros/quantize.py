@@ -4,8 +4,8 @@
 model_int8.onnx`` exports the checkpoint for one input size (:func:`cot_stereo_ros.onnx_export.export_onnx`)
 and quantises it: QDQ format, int8 weights per output channel, uint8 activations calibrated on
 a few hundred pairs (rectified pairs of ``--calibration`` folders, images only, and synthetic
-scenes rendered at that size), each activation's range cut to its 0.01-99.99 percentiles of the
-calibration set (min/max gave twice the error against float32 on the real set:
+scenes rendered at that size, each also as a real camera would deliver it), each activation's
+range cut to its 0.01-99.99 percentiles of the calibration set (min/max gave twice the error against float32 on the real set:
 docs/EXPERIMENTS.md, "INT8"). Only the **convolutions** are quantised, and not all of them: the
 first (it sees the raw image, with the normalisation folded into its weights) and the heads
 whose outputs are disparities, offsets or upsampling weights (``FLOAT_HEADS``) stay float32, as
@@ -35,11 +35,11 @@ import numpy as np
 
 from cot_stereo_ros.cli_common import run_cli
 
-CALIBRATION_SYNTHETIC = 16  # synthetic scenes in a default calibration set
+CALIBRATION_SYNTHETIC = 32  # synthetic scenes in a default calibration set (each also through a camera: 64 pairs)
 QUANTISED_OPS = ("Conv",)
 CALIBRATION_PERCENTILE = 99.99  # activation ranges: this percentile of the calibration set (and 100 minus it)
 FLOAT_HEADS = ("ctx_out", "vctx_out", "ref_out", "up_mask")  # the fast backbone's output convolutions
-RECIPE = 2  # the quantisation recipe above; part of the cache key, so that graphs of an older recipe are rebuilt
+RECIPE = 4  # the quantisation recipe above; part of the cache key, so that graphs of an older recipe are rebuilt
 
 
 class QuantizeError(ValueError):
@@ -54,16 +54,30 @@ def has_vnni(flags: Iterable[str] | None = None) -> bool:
     return bool(f & {"avx512_vnni", "avx_vnni", "amx_int8"})
 
 
-def synthetic_pairs(height: int, width: int, n: int = CALIBRATION_SYNTHETIC, seed: int = 900_000) -> Iterator[tuple]:
-    """``n`` street and objects scenes rendered at ``height`` x ``width`` (deterministic)."""
-    from cot_stereo_ros.synthetic.scenes import render_pair
+def synthetic_pairs(height: int, width: int, n: int = CALIBRATION_SYNTHETIC, seed: int = 900_000,
+                    camera: bool = True) -> Iterator[tuple]:
+    """``n`` street and objects scenes rendered at ``height`` x ``width`` (deterministic), each
+    followed by a copy as a real camera would deliver it (``training.camera``: grey, noise,
+    exposure, blur, JPEG; the shipped ``camera`` settings) unless ``camera`` is false: real images
+    reach activations that clean renders do not (docs/EXPERIMENTS.md, "the int8 recipe")."""
+    import torch
 
+    from cot_stereo_ros.datasets.torch_datasets import image_array
+    from cot_stereo_ros.synthetic.scenes import render_pair
+    from cot_stereo_ros.training.camera import CameraConfig, apply_camera
+
+    realism = CameraConfig.from_dict({"enabled": True})
+    generator = torch.Generator().manual_seed(seed)
     for i in range(n):
         cfg = {"rig": {"width": int(width), "height": int(height)}}
         if i % 2:
             cfg["family"] = "objects"
         s = render_pair(seed + i, cfg)
         yield s.left, s.right
+        if camera:
+            left, right = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0 for x in (s.left, s.right))
+            left, right = apply_camera(realism, left, right, generator)
+            yield image_array(left[0]), image_array(right[0])
 
 
 def folder_pairs(folders: Sequence[str | Path], height: int, width: int, limit: int | None = None) -> Iterator[tuple]:
@@ -212,7 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folders of rectified pairs (left/ + right/, or a layout evaluate reads) for calibration")
     p.add_argument("--max-pairs", type=int, default=300, help="at most this many pairs from the folders")
     p.add_argument("--synthetic", type=int, default=CALIBRATION_SYNTHETIC,
-                   help=f"synthetic scenes rendered at the size, added to the calibration set (default {CALIBRATION_SYNTHETIC})")
+                   help="synthetic scenes rendered at the size, each also with camera realism, added to the calibration "
+                        f"set (default {CALIBRATION_SYNTHETIC})")
     p.add_argument("--out", required=True, help="output .onnx file")
     return p
 

@@ -30,7 +30,7 @@ def test_int8_output_is_close_to_fp32(int8_model):
     import onnx
 
     meta = {p.key: p.value for p in onnx.load(str(int8_model)).metadata_props}
-    assert meta["precision"] == "int8" and meta["calibration_pairs"] == "4" and meta["reduce_range"] == "True"
+    assert meta["precision"] == "int8" and meta["calibration_pairs"] == "8" and meta["reduce_range"] == "True"
     ops = {n.op_type for n in onnx.load(str(int8_model)).graph.node}
     assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops
 
@@ -48,6 +48,13 @@ def test_first_layer_and_heads_stay_float(int8_model):
     assert len(kept) == 4 and {"/ctx_out/Conv", "/ref_out/Conv"} <= set(kept), kept
     assert not any(quantised[k] for k in kept)
     assert sum(quantised.values()) == len(quantised) - len(kept) > 20
+
+
+def test_calibration_scenes_come_clean_and_through_a_camera():
+    pairs = list(synthetic_pairs(H, W, n=2))
+    assert len(pairs) == 4 and all(p.shape == (H, W, 3) and p.dtype == np.uint8 for pair in pairs for p in pair)
+    assert not np.array_equal(pairs[0][0], pairs[1][0])  # the camera's copy differs from the render
+    assert len(list(synthetic_pairs(H, W, n=2, camera=False))) == 2
 
 
 def test_int8_needs_onnxruntime_and_calibration():
