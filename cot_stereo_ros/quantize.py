@@ -63,7 +63,6 @@ def synthetic_pairs(height: int, width: int, n: int = CALIBRATION_SYNTHETIC, see
     import torch
 
     from cot_stereo_ros.datasets.torch_datasets import image_array
-    from cot_stereo_ros.engine import image_tensor
     from cot_stereo_ros.synthetic.scenes import render_pair
     from cot_stereo_ros.training.camera import CameraConfig, apply_camera
 
@@ -76,7 +75,8 @@ def synthetic_pairs(height: int, width: int, n: int = CALIBRATION_SYNTHETIC, see
         s = render_pair(seed + i, cfg)
         yield s.left, s.right
         if camera:
-            left, right = apply_camera(realism, image_tensor(s.left[None]), image_tensor(s.right[None]), generator)
+            left, right = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0 for x in (s.left, s.right))
+            left, right = apply_camera(realism, left, right, generator)
             yield image_array(left[0]), image_array(right[0])
 
 
