@@ -82,11 +82,13 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
         model = build_model(cfg["backbone"], **cfg.get("options", {}))
         if cfg.get("precision") == "int8":  # quantised from a checkpoint file: the shipped one (cached per size)
             model = None
+        fusion = dict(cfg.get("fusion") or {})
+        select = fusion.pop("sgbm_select", None)  # as in the node's fuse_sgbm_config
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
                               precision=cfg.get("precision", "auto"),
                               occlusion="range" if cfg.get("occlusion") else "none",
                               fill_inconsistent=bool(cfg.get("fill")), fuse_sgbm=bool(cfg.get("fuse")),
-                              fuse_bm=bool(cfg.get("fuse_bm")), fusion=cfg.get("fusion"))
+                              fuse_bm=bool(cfg.get("fuse_bm")), fusion=fusion or None, sgbm_select=select)
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
         label = engine.describe()
     base_rss = _rss_mb()
@@ -177,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fast-options", nargs="*", default=[], metavar="JSON",
                    help='also time fast-backbone variants built with these options, e.g. \'{"max_disp": 128}\'')
     p.add_argument("--fusion-options", nargs="*", default=[], metavar="JSON",
-                   help="also the node's defaults with these fuse_sgbm confidence tests, e.g. '{\"lr_tolerance\": 0}'")
+                   help="also the node's defaults with these fuse_sgbm confidence tests, e.g. '{\"lr_tolerance\": 0}', "
+                        "and census-cost choice, e.g. '{\"sgbm_select\": {\"enabled\": false}}'")
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")
     p.add_argument("--repeat", type=int, default=1,
                    help="rounds over all configurations (each a fresh subprocess); the table reports medians")

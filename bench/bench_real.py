@@ -10,7 +10,8 @@ Groups (each scored on all pixels with ground truth and on the non-occluded ones
 
 Configurations (``--configs``): ``node`` (what disparity_node publishes with its shipped defaults,
 profile accurate: the two-view pass with the left-right fill and blend, and SGBM's confident
-matches fused), ``node_bm`` (the same with StereoBM's confident matches where SGBM is not
+matches fused, and SGBM's unfiltered match where its census cost is clearly lower), ``node_nosel``
+(the same without that census-cost choice), ``node_bm`` (the same with StereoBM's confident matches where SGBM is not
 confident: ``fuse_sgbm`` and ``fuse_bm``), ``nofuse`` (the same without the fusion), ``network`` (the left view's estimate
 alone), ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has
 it, else fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8, StereoBM's
@@ -48,8 +49,8 @@ import numpy as np
 from cot_stereo_ros.evaluate import json_safe
 
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
-CONFIGS = ("node", "node_bm", "nofuse", "network", "realtime", "sgbm", "int8", "balanced", "balanced_nobm", "realtime@SCALE",
-           "realtime_bm@SCALE")
+CONFIGS = ("node", "node_nosel", "node_bm", "nofuse", "network", "realtime", "sgbm", "int8", "balanced", "balanced_nobm",
+           "realtime@SCALE", "realtime_bm@SCALE")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
@@ -86,6 +87,8 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
         for name, ckpt in checkpoints.items():
             if cfg == "node":  # profile accurate: both views, the fill and SGBM's confident matches
                 eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True)
+            elif cfg == "node_nosel":  # the same without the census-cost choice where SGBM is not confident
+                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, sgbm_select={"enabled": False})
             elif cfg == "node_bm":  # the same with StereoBM's matches where SGBM is not confident (both fusions)
                 eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, fuse_bm=True)
             elif cfg == "nofuse":  # the same without the SGBM fusion (the node's default before it)

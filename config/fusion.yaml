@@ -13,3 +13,14 @@ bm:
   speckle_size: 100       # speckle filter window (pixels) and range (disparity x 16)
   speckle_range: 32
   min_disparity: 1.0      # drop matches below this (far field, sky)
+# Where SGBM is not confident (fuse_sgbm, profile accurate): SGBM's unfiltered match (no uniqueness or
+# speckle filter; a third SGBM run) replaces the network's disparity where its census cost is clearly
+# lower (cot_stereo_ros.census). window and ratio: the best of bench/bench_select.py's grid on 40 synthetic
+# scenes through the camera model; level on the clean street scenes, better on every real group
+# (docs/EXPERIMENTS.md, "choosing by the census cost").
+sgbm_select:
+  enabled: true
+  census_radius: 3        # census window 7x7 (48 bits), 1..3
+  window: 13              # box over which the per-pixel Hamming distance is averaged (odd)
+  ratio: 0.7              # SGBM's cost must be below this fraction of the network's
+  min_gap: 3.0            # only where the two disagree by more than this many px (D1's threshold)

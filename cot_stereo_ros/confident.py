@@ -19,6 +19,11 @@ How often the kept matches are right, per real set: docs/BENCHMARKS.md ("Proxy l
 StereoBM (:class:`BMConfig`, :func:`bm_confident`; defaults: ``config/fusion.yaml``, section
 ``bm``) is the cheap matcher: one run on the grey images with OpenCV's own texture, uniqueness,
 left-right and speckle checks, about a third of SGBM's time at 1242x375.
+
+Where SGBM is not confident, :func:`select_by_cost` (:class:`SelectConfig`; defaults:
+``config/fusion.yaml``, section ``sgbm_select``) still lets SGBM's unfiltered match replace the
+network's disparity where it explains the pair clearly better by the census cost
+(:mod:`cot_stereo_ros.census`): a third SGBM run per pair.
 """
 from __future__ import annotations
 
@@ -39,6 +44,8 @@ def _shipped_with(cls: type, file: str, section: str, cfg: Mapping[str, Any] | N
     from cot_stereo_ros.config import config_path, load_yaml
 
     shipped = dict(load_yaml(config_path(file))[section])
+    if cfg is not None and not isinstance(cfg, Mapping):
+        raise ProxyError(f"{what} settings must be a mapping of keys to values, got {type(cfg).__name__}")
     cfg = dict(cfg or {})
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(cfg) - known)
@@ -96,6 +103,59 @@ class BMConfig:
         if out.uniqueness < 0 or out.texture_threshold < 0 or out.min_disparity < 0 or out.lr_tolerance < -1:
             raise ProxyError("StereoBM uniqueness, texture_threshold and min_disparity must be >= 0, lr_tolerance >= -1")
         return out
+
+
+@dataclass
+class SelectConfig:
+    """The census-cost choice where SGBM is not confident (module doc); no defaults here: they are
+    ``config/fusion.yaml``'s ``sgbm_select``."""
+
+    enabled: bool
+    census_radius: int
+    window: int
+    ratio: float
+    min_gap: float
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "SelectConfig":
+        """The shipped defaults overridden by ``cfg`` (unknown keys are an error)."""
+        from cot_stereo_ros.census import MAX_RADIUS
+
+        out = _shipped_with(cls, "fusion.yaml", "sgbm_select", cfg, "sgbm_select")
+        if not isinstance(out.enabled, bool):
+            raise ProxyError(f"sgbm_select enabled must be true or false, got {out.enabled!r}")
+        whole = all(isinstance(v, int) and not isinstance(v, bool) for v in (out.census_radius, out.window))
+        if not whole or not 1 <= out.census_radius <= MAX_RADIUS or out.window < 1 or out.window % 2 == 0:
+            raise ProxyError(f"sgbm_select needs census_radius in 1..{MAX_RADIUS} and an odd window >= 1, got "
+                             f"{out.census_radius}, {out.window}")
+        if not 0 < out.ratio <= 1 or out.min_gap < 0:
+            raise ProxyError(f"sgbm_select needs ratio in (0, 1] and min_gap >= 0, got {out.ratio}, {out.min_gap}")
+        return out
+
+
+def select_by_cost(network: np.ndarray, confident: np.ndarray, left: np.ndarray, right: np.ndarray,
+                   proxy: ProxyConfig | None = None, cfg: SelectConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """SGBM's unfiltered match (no uniqueness or speckle filter; ``proxy``'s range and block;
+    negative where SGBM has none) and the mask of the pixels where it should replace the
+    ``network``'s disparity: not ``confident``,
+    the two differ by more than ``min_gap`` px, and the match's census cost is below ``ratio`` times
+    the network's (each map's cost over its own window)."""
+    from cot_stereo_ros.census import census_cost, census_transform
+
+    proxy, cfg = proxy or ProxyConfig.from_dict(), cfg or SelectConfig.from_dict()
+    left, right = _checked_pair(left, right, "sgbm_select")
+    if _too_small(left, proxy.block_size):
+        return _none_confident(left)
+    matcher = sgbm_matcher(left.shape[1], 3, proxy.num_disp, proxy.block_size, uniqueness=0, speckle_size=0,
+                           speckle_range=0)
+    raw = matcher.compute(left, right)
+    match = raw.astype(np.float32) / 16.0
+    census_l, census_r = census_transform(grey(left), cfg.census_radius), census_transform(grey(right), cfg.census_radius)
+    cost_net = census_cost(census_l, census_r, network, cfg.window)
+    cost_match = census_cost(census_l, census_r, match, cfg.window)
+    take = (~confident & (raw >= 0) & (match >= max(proxy.min_disparity, 0.0))
+            & (np.abs(match - network) > cfg.min_gap) & (cost_match < cfg.ratio * cost_net))
+    return match, take
 
 
 def bm_confident(left: np.ndarray, right: np.ndarray, cfg: BMConfig | None = None) -> tuple[np.ndarray, np.ndarray]:

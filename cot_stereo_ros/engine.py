@@ -206,7 +206,10 @@ class StereoEngine:
     (docs/BENCHMARKS.md). ``fuse_bm``: the same with OpenCV StereoBM's confident matches (one run
     with its own checks, about a third of SGBM's time; ``bm_fusion`` = overrides of
     config/fusion.yaml's ``bm`` section); fewer pixels, less gain. Both: SGBM's matches first,
-    StereoBM's where SGBM is not confident.
+    StereoBM's where SGBM is not confident. With ``fuse_sgbm``, where neither is confident SGBM's
+    unfiltered match still replaces the network's disparity when its census cost is clearly lower
+    (:func:`.confident.select_by_cost`, a third SGBM run; ``sgbm_select`` = overrides of
+    config/fusion.yaml's ``sgbm_select`` section, e.g. ``{"enabled": False}``).
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
@@ -214,7 +217,7 @@ class StereoEngine:
                  occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
                  fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto",
                  fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None, fuse_bm: bool = False,
-                 bm_fusion: Mapping[str, Any] | None = None) -> None:
+                 bm_fusion: Mapping[str, Any] | None = None, sgbm_select: Mapping[str, Any] | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -233,13 +236,15 @@ class StereoEngine:
             if not isinstance(value, bool):
                 raise ValueError(f"{name} must be True or False, got {value!r}")
         self.fuse_sgbm, self.fuse_bm, self.fusion, self.bm_fusion = fuse_sgbm, fuse_bm, None, None
+        self.selection = None  # confident.SelectConfig of fuse_sgbm
         self.fused_share: float | None = None  # share of the last output's pixels taken from the classical matchers
-        if fuse_sgbm or fusion is not None:
-            from .confident import ProxyConfig
+        if fuse_sgbm or fusion is not None or sgbm_select is not None:
+            from .confident import ProxyConfig, SelectConfig
 
             self.fusion = ProxyConfig.from_dict(fusion)  # ProxyError: a ValueError
             if self.fusion.agree_network is not None:
                 raise ValueError("fusion: agree_network compares SGBM with the network it would replace; leave it null")
+            self.selection = SelectConfig.from_dict(sgbm_select)
         if fuse_bm or bm_fusion is not None:
             from .confident import BMConfig
 
@@ -302,6 +307,8 @@ class StereoEngine:
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
         fuse = f"; confident {self.fused_matchers} matches fused" if self.fused_matchers else ""
+        if self.fuse_sgbm and self.selection.enabled:
+            fuse += ", SGBM's unfiltered match where its census cost is lower"
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")
@@ -397,14 +404,18 @@ class StereoEngine:
 
     def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, float]:
         """``disp`` with the classical matchers' confident matches in their place (``fuse_sgbm``
-        first, then ``fuse_bm`` where SGBM is not confident), and the share of pixels they took."""
-        from .confident import bm_confident, proxy_labels
+        first, then ``fuse_bm`` where SGBM is not confident; then SGBM's unfiltered match where its
+        census cost is clearly lower), and the share of pixels they took."""
+        from .confident import bm_confident, proxy_labels, select_by_cost
 
         out, taken = disp, np.zeros(disp.shape, bool)
         for on, match, cfg in ((self.fuse_bm, bm_confident, self.bm_fusion), (self.fuse_sgbm, proxy_labels, self.fusion)):
             if on:  # StereoBM first, so that SGBM's matches overwrite it where both are confident
                 matched, confident = match(left, right, cfg)
                 out, taken = np.where(confident, matched, out), taken | confident
+        if self.fuse_sgbm and self.selection.enabled:
+            match, chosen = select_by_cost(disp, taken, left, right, self.fusion, self.selection)
+            out, taken = np.where(chosen, match, out), taken | chosen
         return out.astype(np.float32, copy=False), float(taken.mean())
 
 

@@ -276,7 +276,8 @@ def test_fuse_sgbm_puts_the_confident_sgbm_matches_in_place_of_the_network():
 
     s = render_pair(3, {"render_scale": 0.3})
     plain = StereoEngine(_Const(), occlusion="none").infer(s.left, s.right).disparity
-    fused_engine = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64})
+    fused_engine = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64},
+                                sgbm_select={"enabled": False})
     fused = fused_engine.infer(s.left, s.right).disparity
     sgbm, confident = proxy_labels(s.left, s.right, ProxyConfig.from_dict({"num_disp": 64}))
     assert 0.2 < confident.mean() < 1.0  # a real share of the pixels, not all of them
@@ -317,7 +318,8 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
         StereoEngine(_Const(), fuse_bm=True, bm_fusion={"num_disparities": 64})
     with pytest.raises(ValueError, match="odd block_size"):
         StereoEngine(_Const(), fuse_bm=True, bm_fusion={"block_size": 8})
-    both = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fuse_bm=True)  # SGBM first, StereoBM elsewhere
+    both = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fuse_bm=True,  # SGBM first, StereoBM elsewhere
+                        sgbm_select={"enabled": False})
     union = both.infer(s.left, s.right).disparity
     sgbm, sure = proxy_labels(s.left, s.right)
     assert np.array_equal(union[sure], sgbm[sure])
@@ -325,6 +327,42 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
     assert np.array_equal(union[~confident & ~sure], plain[~confident & ~sure])
     assert both.fused_share == pytest.approx((confident | sure).mean())
     assert "confident SGBM and StereoBM matches fused" in both.describe()
+
+
+def test_sgbm_select_takes_sgbm_where_its_census_cost_is_clearly_lower():
+    """Where SGBM is not confident, its unfiltered match replaces the network's disparity only
+    where the two differ by more than min_gap and the match's census cost is below ratio x the
+    network's; everywhere else the confident-only fusion stands."""
+    from cot_stereo_ros.baselines import grey
+    from cot_stereo_ros.census import census_cost, census_transform
+    from cot_stereo_ros.confident import ProxyConfig, SelectConfig, proxy_labels, select_by_cost
+    from cot_stereo_ros.metrics import disparity_metrics
+    from cot_stereo_ros.synthetic.scenes import render_pair
+
+    s = render_pair(3, {"render_scale": 0.3})
+    plain = StereoEngine(_Const(), occlusion="none").infer(s.left, s.right).disparity
+    confident_only = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64},
+                                  sgbm_select={"enabled": False})
+    engine = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64})
+    before, fused = confident_only.infer(s.left, s.right).disparity, engine.infer(s.left, s.right).disparity
+    proxy, cfg = ProxyConfig.from_dict({"num_disp": 64}), SelectConfig.from_dict()
+    _, confident = proxy_labels(s.left, s.right, proxy)
+    match, chosen = select_by_cost(plain, confident, s.left, s.right, proxy, cfg)
+    assert 0.01 < chosen.mean() and not (chosen & confident).any()
+    assert np.array_equal(fused[chosen], match[chosen]) and np.array_equal(fused[~chosen], before[~chosen])
+    census_l, census_r = census_transform(grey(s.left)), census_transform(grey(s.right))
+    cost_net, cost_match = (census_cost(census_l, census_r, d, cfg.window) for d in (plain, match))
+    assert (cost_match[chosen] < cfg.ratio * cost_net[chosen]).all()
+    assert (np.abs(match - plain)[chosen] > cfg.min_gap).all()
+    truth = s.disp_left
+    assert disparity_metrics(fused, truth, s.valid)["d1_all"] < disparity_metrics(before, truth, s.valid)["d1_all"]
+    assert engine.fused_share == pytest.approx((confident | chosen).mean())
+    assert "census cost" in engine.describe() and "census cost" not in confident_only.describe()
+    for bad, message in (({"ratio": 0.0}, "ratio in"), ({"window": 8}, "odd window"), ({"census_radius": 4}, "census_radius"),
+                         ({"window": 9.0}, "odd window"),
+                         ({"enabled": "yes"}, "true or false"), ({"ration": 0.5}, "unknown sgbm_select key")):
+        with pytest.raises(ValueError, match=message):
+            StereoEngine(_Const(), fuse_sgbm=True, sgbm_select=bad)
 
 
 @pytest.mark.parametrize("shape", [(8, 8), (5, 100), (7, 24), (100, 16)])

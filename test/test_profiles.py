@@ -112,12 +112,26 @@ def test_node_fuse_sgbm_config_reaches_the_engine_and_bad_keys_are_named(ros_con
     from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError
 
     good = tmp_path / "one_run.yaml"
-    good.write_text("lr_tolerance: 0.0\nuniqueness: 20\n")
+    good.write_text("lr_tolerance: 0.0\nuniqueness: 20\nsgbm_select: {ratio: 0.5}\n")
     node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm_config", value=str(good))])
     try:
         assert node.engine.fuse_sgbm and node.engine.fusion.lr_tolerance == 0.0 and node.engine.fusion.uniqueness == 20
+        assert node.engine.selection.enabled and node.engine.selection.ratio == 0.5
     finally:
         node.destroy_node()
+    for text, error in (("sgbm_select: {enabled: false}\n", None), ("sgbm_select: {ration: 0.5}\n", "unknown sgbm_select key"),
+                        ("sgbm_select: off\n", "sgbm_select settings must be a mapping")):
+        (tmp_path / "select.yaml").write_text(text)
+        override = [Parameter("fuse_sgbm_config", value=str(tmp_path / "select.yaml"))]
+        if error:
+            with pytest.raises(NodeConfigError, match=f"fuse_sgbm_config .*select.yaml.*{error}"):
+                DisparityNode(context=ros_context, parameter_overrides=override)
+            continue
+        node = DisparityNode(context=ros_context, parameter_overrides=override)
+        try:
+            assert node.engine.fuse_sgbm and not node.engine.selection.enabled
+        finally:
+            node.destroy_node()
     bad = tmp_path / "typo.yaml"
     bad.write_text("lr_tolerence: 0.0\n")
     with pytest.raises(NodeConfigError, match="fuse_sgbm_config .*typo.yaml.*unknown proxy key"):

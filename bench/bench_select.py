@@ -1,0 +1,116 @@
+"""The census-cost choice of the SGBM fusion (``config/fusion.yaml``, ``sgbm_select``), over a grid.
+
+Scores the node's defaults (profile accurate) with the choice off and with each ``window`` x
+``ratio`` of the grid, D1 pooled per group. The scenes it is chosen on: synthetic street and
+objects scenes (alternating; seeds 700000 on) passed through ``training.camera`` (grey, noise,
+exposure, blur, JPEG), as real cameras would deliver them; with ``--data``, the real development
+groups of ``bench_real.py`` are scored too (reported, not chosen on).
+
+Usage:
+    .venv/bin/python bench/bench_select.py [--pairs 40] [--data ../shared/data] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from bench_real import GROUPS, group_folder
+
+WINDOWS = (5, 9, 13)
+RATIOS = (0.5, 0.6, 0.7, 0.85)
+
+
+def camera_scenes(n: int, seed: int = 700_000) -> Iterator[tuple]:
+    """(left, right, truth, valid) of ``n`` synthetic scenes as a camera delivers them (deterministic)."""
+    import torch
+
+    from cot_stereo_ros.datasets.torch_datasets import image_array
+    from cot_stereo_ros.synthetic.scenes import render_pair
+    from cot_stereo_ros.training.camera import CameraConfig, apply_camera
+
+    realism = CameraConfig.from_dict({"enabled": True})
+    generator = torch.Generator().manual_seed(5)
+    for i in range(n):
+        s = render_pair(seed + i, {"family": "objects"} if i % 2 else None)
+        left, right = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0 for x in (s.left, s.right))
+        left, right = apply_camera(realism, left, right, generator)
+        yield image_array(left[0]), image_array(right[0]), s.disp_left, s.disp_left > 0
+
+
+def real_pairs(data: Path, scratch: Path) -> Iterator[tuple[str, tuple]]:
+    from cot_stereo_ros.datasets.readers import open_folder
+
+    for g in GROUPS:
+        reader = open_folder(group_folder(data, g, scratch))
+        for i in range(len(reader)):
+            p = reader[i]
+            if p.disp is not None:
+                yield g, (p.left, p.right, p.disp, p.valid)
+
+
+def score(groups: dict[str, list[tuple]], select: dict | None) -> dict[str, float]:
+    """Pooled D1 per group of the fused output with the choice ``select`` (None: off)."""
+    from cot_stereo_ros.confident import ProxyConfig, SelectConfig, select_by_cost
+    from cot_stereo_ros.metrics import combine, disparity_metrics
+
+    proxy = ProxyConfig.from_dict()
+    out = {}
+    for g, items in groups.items():
+        stats = []
+        for left, right, truth, valid, network, matched, confident in items:
+            fused = np.where(confident, matched, network)
+            if select is not None:
+                match, chosen = select_by_cost(network, confident, left, right, proxy,
+                                               replace(SelectConfig.from_dict(), enabled=True, **select))
+                fused = np.where(chosen, match, fused)
+            stats.append(disparity_metrics(fused, truth, valid=valid))
+        out[g] = combine(stats)["d1_all"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--pairs", type=int, default=40, help="synthetic scenes through the camera model")
+    p.add_argument("--data", type=Path, help="the shared data folder: also score the real development groups")
+    p.add_argument("--json", type=Path, help="write every figure here")
+    args = p.parse_args(argv)
+    from tqdm import tqdm
+
+    from cot_stereo_ros.confident import proxy_labels
+    from cot_stereo_ros.engine import StereoEngine
+
+    engine = StereoEngine(None, fill_inconsistent=True)  # the node's defaults without the fusion
+
+    def prepared(left, right, truth, valid):
+        matched, confident = proxy_labels(left, right)
+        return left, right, truth, valid, np.asarray(engine.infer(left, right).disparity), matched, confident
+
+    groups: dict[str, list[tuple]] = {"synthetic+camera": [prepared(*s) for s in tqdm(
+        camera_scenes(args.pairs), total=args.pairs, desc="synthetic", file=sys.stderr)]}
+    with tempfile.TemporaryDirectory() as scratch:
+        if args.data:
+            for g, pair in tqdm(real_pairs(args.data, Path(scratch)), desc="real", file=sys.stderr):
+                groups.setdefault(g, []).append(prepared(*pair))
+    rows = [("off", score(groups, None))]
+    for window in WINDOWS:
+        for ratio in RATIOS:
+            rows.append((f"window {window}, ratio {ratio}", score(groups, {"window": window, "ratio": ratio})))
+    names = list(groups)
+    print("| choice | " + " | ".join(f"{g} D1 %" for g in names) + " |")
+    print("|---|" + "---|" * len(names))
+    for label, res in rows:
+        print(f"| {label} | " + " | ".join(f"{res[g]:.2f}" for g in names) + " |")
+    if args.json:
+        args.json.write_text(json.dumps({label: res for label, res in rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
