@@ -202,8 +202,8 @@ class StereoEngine:
     ``fuse_sgbm``: where OpenCV SGBM's match on the full-resolution pair passes the proxy labels'
     confidence tests (:mod:`.confident`, ``fusion`` = overrides of config/train.yaml's ``proxy``
     section), it replaces the network's disparity (the occlusion map stays the network's). On the
-    real development set this lowers D1 by 13-23 % per group, at the cost of two SGBM runs per pair
-    (docs/BENCHMARKS.md). ``fuse_bm``: the same with OpenCV StereoBM's confident matches (one run
+    real development set the fusion lowers D1 by 19-26 % per group, at the cost of three SGBM runs
+    per pair with the choice below (docs/BENCHMARKS.md). ``fuse_bm``: the same with OpenCV StereoBM's confident matches (one run
     with its own checks, about a third of SGBM's time; ``bm_fusion`` = overrides of
     config/fusion.yaml's ``bm`` section); fewer pixels, less gain. Both: SGBM's matches first,
     StereoBM's where SGBM is not confident. With ``fuse_sgbm``, where neither is confident SGBM's

@@ -15,7 +15,8 @@ passed at start-up, a CLI flag) overrides the profile's value:
   pass takes no longer than OpenCV SGBM on the same frame, measured once on the first frame
   (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.
 - ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
-  they pass the proxy labels' tests (``StereoEngine(fuse_sgbm=True)``; two SGBM runs per pair).
+  they pass the proxy labels' tests, and its unfiltered match elsewhere where its census cost is
+  clearly lower (``StereoEngine(fuse_sgbm=True)``; three SGBM runs per pair).
 - ``fuse_bm`` (balanced): the same with OpenCV StereoBM's (one run, about a third of SGBM's
   time). Not in realtime: there its cost would lower the measured scale, and at the lower scale
   the fused output was worse on the synthetic scenes than the plain one (docs/EXPERIMENTS.md).

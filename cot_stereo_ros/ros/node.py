@@ -96,8 +96,9 @@ PARAMS: dict[str, _Spec] = {
                                "(occluded bands, mismatches) by their background row neighbour; runs the "
                                "right-view pass on every frame", True),
     "fuse_sgbm": _Spec("where OpenCV SGBM's match passes the proxy labels' confidence tests (uniqueness, a "
-                       "mirrored left-right check, speckles), it replaces the network's disparity; two SGBM runs "
-                       "per frame", True),
+                       "mirrored left-right check, speckles), it replaces the network's disparity, and elsewhere "
+                       "its unfiltered match where its census cost is clearly lower; three SGBM runs per frame",
+                       True),
     "fuse_sgbm_config": _Spec("a YAML file of confidence tests for fuse_sgbm, over config/train.yaml's proxy "
                               "section (e.g. {lr_tolerance: 0.0}: one SGBM run, OpenCV's own check only), and "
                               "optionally sgbm_select: over config/fusion.yaml's census-cost choice (e.g. "
