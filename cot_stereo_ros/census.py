@@ -41,8 +41,12 @@ def census_transform(grey: np.ndarray, radius: int = 3) -> np.ndarray:
 
 def census_cost(census_left: np.ndarray, census_right: np.ndarray, disparity: np.ndarray, window: int = 9) -> np.ndarray:
     """HxW float32: the window-averaged Hamming distance of each left pixel's census to the right
-    census at ``x - round(d)`` (matches left of the image take its first column)."""
+    census at ``x - round(d)`` (matches left of the image take its first column; a non-finite
+    disparity counts as all 64 bits different, so it never wins a comparison)."""
     h, w = disparity.shape
-    xr = np.clip(np.rint(np.arange(w, dtype=np.float32)[None, :] - disparity), 0, w - 1).astype(np.intp)
+    finite = np.isfinite(disparity)
+    x_match = np.arange(w, dtype=np.float32)[None, :] - np.where(finite, disparity, 0.0)
+    xr = np.clip(np.rint(x_match), 0, w - 1).astype(np.intp)
     distance = np.bitwise_count(census_left ^ np.take_along_axis(census_right, xr, axis=1)).astype(np.float32)
+    distance[~finite] = 64.0
     return cv2.blur(distance, (window, window))

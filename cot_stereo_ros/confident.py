@@ -154,7 +154,7 @@ def select_by_cost(network: np.ndarray, confident: np.ndarray, left: np.ndarray,
     cost_net = census_cost(census_l, census_r, network, cfg.window)
     cost_match = census_cost(census_l, census_r, match, cfg.window)
     take = (~confident & (raw >= 0) & (match >= max(proxy.min_disparity, 0.0))
-            & (np.abs(match - network) > cfg.min_gap) & (cost_match < cfg.ratio * cost_net))
+            & ~(np.abs(match - network) <= cfg.min_gap) & (cost_match < cfg.ratio * cost_net))  # NaN: differs
     return match, take
 
 

@@ -37,6 +37,15 @@ def test_cost_is_zero_at_the_true_disparity_and_higher_elsewhere():
     assert wrong[inner].min() > 10  # about half of the 48 bits differ for unrelated patches
 
 
+def test_non_finite_disparities_cost_the_most_and_do_not_raise():
+    g = np.random.default_rng(2).integers(0, 255, (20, 30), np.uint8)
+    c = census_transform(g)
+    d = np.full(g.shape, 2.0, np.float32)
+    d[5, 5], d[6, 6], d[7, 7] = np.nan, np.inf, -np.inf
+    cost = census_cost(c, c, d, window=1)
+    assert (cost[[5, 6, 7], [5, 6, 7]] == 64).all() and np.isfinite(cost).all() and cost.max() == 64
+
+
 def test_bad_census_arguments():
     with pytest.raises(ValueError, match="census radius"):
         census_transform(np.zeros((8, 8), np.uint8), 4)
