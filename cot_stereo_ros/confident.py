@@ -28,6 +28,7 @@ network's disparity where it explains the pair clearly better by the census cost
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -131,6 +132,20 @@ class SelectConfig:
         if not 0 < out.ratio <= 1 or out.min_gap < 0:
             raise ProxyError(f"sgbm_select needs ratio in (0, 1] and min_gap >= 0, got {out.ratio}, {out.min_gap}")
         return out
+
+
+def fusion_file(path: str | Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """A ``fuse_sgbm_config`` YAML file (the node's parameter, the CLIs' ``--fuse-sgbm-config``):
+    its overrides of the confidence tests (``ProxyConfig``) and of its ``sgbm_select`` mapping
+    (``SelectConfig``; None if absent), both checked now. Raises ValueError (unknown keys, bad
+    values, not a mapping) or OSError."""
+    from cot_stereo_ros.config import load_yaml
+
+    tests = dict(load_yaml(path))
+    select = tests.pop("sgbm_select", None)
+    ProxyConfig.from_dict(tests)
+    SelectConfig.from_dict(select)
+    return tests, select
 
 
 def select_by_cost(network: np.ndarray, confident: np.ndarray, left: np.ndarray, right: np.ndarray,

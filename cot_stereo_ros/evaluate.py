@@ -19,14 +19,14 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
 
 from cot_stereo_ros.baselines import BASELINES
 from cot_stereo_ros.choices import PRECISIONS
-from cot_stereo_ros.cli_common import add_fusion_flags, run_cli
+from cot_stereo_ros.cli_common import add_fusion_flags, fusion_options, run_cli
 from cot_stereo_ros.datasets.readers import StereoPair, open_folder
 from cot_stereo_ros.fileio import atomic_write
 from cot_stereo_ros.metrics import combine, disparity_metrics, kitti_fill, occlusion_metrics
@@ -89,7 +89,8 @@ def _model_method(checkpoint: str | None, device: str, scale: float | str = 1.0,
                   lr_blend: float | None = None, precision: str = "auto",
                   occlusion: str = "range",
                   fuse_sgbm: bool = False,
-                  fuse_bm: bool = False) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
+                  fuse_bm: bool = False,
+                  fusion: Mapping[str, Any] | None = None) -> Callable[[StereoPair], tuple[np.ndarray, np.ndarray | None]]:
     try:
         from cot_stereo_ros.engine import StereoEngine
     except ImportError as exc:
@@ -108,7 +109,7 @@ def _model_method(checkpoint: str | None, device: str, scale: float | str = 1.0,
     try:
         engine = StereoEngine(checkpoint=str(path), device=device, scale=1.0 if scale == "auto" else scale,
                               fill_inconsistent=fill_inconsistent, precision=precision, occlusion=occlusion,
-                              fuse_sgbm=fuse_sgbm, fuse_bm=fuse_bm, **blend)
+                              fuse_sgbm=fuse_sgbm, fuse_bm=fuse_bm, **blend, **(fusion or {}))
     except ValueError as exc:
         raise EvaluateError(str(exc)) from None
     pending = [scale == "auto"]
@@ -200,11 +201,12 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
              device: str = "cpu", num_disp: int = 128, log: Callable[[str], Any] = print,
              scale: float | None = None, fill_inconsistent: bool | None = None, lr_blend: float | None = None,
              precision: str | None = None, profile: str | None = None,
-             fuse_sgbm: bool | None = None, fuse_bm: bool | None = None) -> dict[str, Any]:
+             fuse_sgbm: bool | None = None, fuse_bm: bool | None = None,
+             fuse_sgbm_config: str | Path | None = None) -> dict[str, Any]:
     """Run ``methods`` on every pair with ground truth; returns {'methods': {name: metrics}, 'per_pair': [...]}.
     ``scale``, ``fill_inconsistent``, ``lr_blend``, ``precision``, ``fuse_sgbm``, ``fuse_bm``: the network's inference options
     (see ``StereoEngine``; None: its default, or ``profile``'s: ``profiles.resolve_profile``, the explicit ones on
-    top)."""
+    top); ``fuse_sgbm_config``: a YAML of other SGBM fusion settings (``confident.fusion_file``)."""
     occlusion = "range"
     if profile is not None:
         try:
@@ -229,8 +231,9 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")
+    fusion = fusion_options(str(fuse_sgbm_config) if fuse_sgbm_config else None) if fuse_sgbm else {}
     runners = {m: (_model_method(checkpoint, device, scale, fill_inconsistent, lr_blend, precision, occlusion, fuse_sgbm,
-                                 fuse_bm)
+                                 fuse_bm, fusion)
                    if m == "model"
                    else _baseline_method(m, num_disp)) for m in methods}
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
@@ -267,7 +270,7 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     return {"dataset": str(dataset), "layout": reader.layout, "pairs": n, "profile": profile,
             "scale": engine.scale if engine is not None else scale,
             "fill_inconsistent": fill_inconsistent, "lr_blend": _effective_blend(runners), "fuse_sgbm": fuse_sgbm,
-            "fuse_bm": fuse_bm,
+            "fuse_bm": fuse_bm, "fuse_sgbm_config": fusion or None,
             "precision": getattr(getattr(runners.get("model"), "engine", None), "precision", None),
             "methods": {m: combine(per_method[m]) for m in methods}, "per_pair": per_pair}
 
@@ -291,7 +294,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     res = evaluate(args.dataset, methods, args.checkpoint, args.layout, args.max_pairs, args.panels, args.device,
                    args.num_disp, log=lambda s: print(s, file=sys.stderr), scale=args.scale,
                    fill_inconsistent=args.fill_inconsistent, lr_blend=args.lr_blend, precision=args.precision,
-                   profile=args.profile, fuse_sgbm=args.fuse_sgbm, fuse_bm=args.fuse_bm)
+                   profile=args.profile, fuse_sgbm=args.fuse_sgbm, fuse_bm=args.fuse_bm,
+                   fuse_sgbm_config=args.fuse_sgbm_config)
     print(format_table(res["methods"]))
     if args.json:
         with atomic_write(args.json, "w") as f:

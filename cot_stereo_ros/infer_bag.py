@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from cot_stereo_ros.choices import PRECISIONS
-from cot_stereo_ros.cli_common import add_fusion_flags, run_cli
+from cot_stereo_ros.cli_common import add_fusion_flags, fusion_options, run_cli
 from cot_stereo_ros.profiles import PROFILES, resolve_profile
 
 
@@ -138,7 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=st["fill_inconsistent"],
                                   precision=st["precision"], scale=1.0 if st["scale"] == "auto" else st["scale"],
-                                  occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], fuse_bm=st["fuse_bm"], **blend)
+                                  occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], fuse_bm=st["fuse_bm"], **blend,
+                                  **(fusion_options(args.fuse_sgbm_config) if st["fuse_sgbm"] else {}))
         except ValueError as exc:
             raise InferBagError(str(exc)) from None
         pending = [st["scale"] == "auto"]  # realtime: measured on the first pair, as the node does

@@ -147,3 +147,29 @@ def test_profiles_score_what_the_node_would_publish(folder, tmp_path):
     assert not off["fuse_bm"]
     with pytest.raises(ValueError, match="accurate, balanced, realtime"):
         evaluate(folder, ["model"], checkpoint=ckpt, log=lambda s: None, profile="quick")
+
+
+def test_fuse_sgbm_config_reaches_the_engine_and_bad_files_are_one_line_errors(folder, tmp_path, capsys):
+    from cot_stereo_ros.evaluate import main
+    from cot_stereo_ros.models import build_model
+    from cot_stereo_ros.models.checkpoint import save_checkpoint
+
+    ckpt = str(save_checkpoint(tmp_path / "tiny.pt", build_model("fast", max_disp=32)))
+    off = tmp_path / "off.yaml"
+    off.write_text("sgbm_select: {enabled: false}\nuniqueness: 20\n")
+    run = dict(checkpoint=ckpt, max_pairs=1, log=lambda s: None, fuse_sgbm=True)
+    default = evaluate(folder, ["model"], **run)
+    confident_only = evaluate(folder, ["model"], fuse_sgbm_config=off, **run)
+    assert confident_only["fuse_sgbm_config"] == {"fusion": {"uniqueness": 20}, "sgbm_select": {"enabled": False}}
+    assert default["fuse_sgbm_config"] is None
+    assert default["methods"]["model"]["epe_all"] != confident_only["methods"]["model"]["epe_all"]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("sgbm_select: {ratio: 2.0}\n")
+    with pytest.raises(ValueError, match="--fuse-sgbm-config .*bad.yaml.*ratio in"):
+        evaluate(folder, ["model"], fuse_sgbm_config=bad, **run)
+    from cot_stereo_ros.cli_common import run_cli
+
+    assert run_cli(main, [str(folder), "--methods", "model", "--checkpoint", ckpt, "--fuse-sgbm",
+                          "--fuse-sgbm-config", str(tmp_path / "none.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--fuse-sgbm-config" in err[0] and "no such config file" in err[0]

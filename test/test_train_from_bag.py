@@ -139,6 +139,13 @@ def test_infer_bag_profile_realtime_writes_one_view(trained, tiny_bag, tmp_path,
     assert info.value.code == 2 and "'accurate', 'balanced', 'realtime'" in capsys.readouterr().err
     rc, _, err = run_cli(capsys, infer_bag.cli, [str(tiny_bag), "--out", str(tmp_path / "y.bag"), "--precision", "int8"])
     assert_one_line_error(rc, err, "precision int8 needs backend='onnxruntime'")
+    (tmp_path / "typo.yaml").write_text("sgbm_select: {windw: 9}\n")
+    out = tmp_path / "z.bag"
+    rc, _, err = run_cli(capsys, infer_bag.cli, [str(tiny_bag), "--out", str(out), "--fuse-sgbm-config",
+                                                 str(tmp_path / "typo.yaml")])
+    assert_one_line_error(rc, err, "unknown sgbm_select key")
+    assert "--fuse-sgbm-config" in err and "typo.yaml" in err
+    assert not out.exists()  # refused before anything is written
 
 
 def test_help_documents_every_option(capsys):

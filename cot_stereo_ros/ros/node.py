@@ -427,13 +427,10 @@ class DisparityNode(Node):
         s = self._profile.settings
         fusion = select = None
         if p("fuse_sgbm_config"):
-            from cot_stereo_ros.confident import ProxyConfig, SelectConfig
+            from cot_stereo_ros.confident import fusion_file
 
             try:
-                fusion = dict(load_yaml(p("fuse_sgbm_config")) or {})
-                select = fusion.pop("sgbm_select", None)
-                ProxyConfig.from_dict(fusion)
-                SelectConfig.from_dict(select)
+                fusion, select = fusion_file(p("fuse_sgbm_config"))
             except (ValueError, OSError) as exc:
                 raise NodeConfigError(f"fuse_sgbm_config {p('fuse_sgbm_config')}: {str(exc).splitlines()[0]}") from None
         try:
