@@ -437,17 +437,23 @@ def test_every_bad_input_is_skipped_and_the_node_keeps_serving(harness):
         wait_for(lambda: h.count() == served["n"], 10, f"a good pair after the bad input at {t - 1}")
         assert h.received["disparity"][-1].header.stamp.sec == t
 
+    def refused(n: int) -> None:  # before the next pair: a pending pair is dropped when a newer one arrives
+        wait_for(lambda: h.node.statistics().get("bad_input", 0) == n, 10, f"bad input {n} to be refused")
+
     serve_next(1)
     # 1. left/right size mismatch
     h.publish(2 * SEC, good[0], np.zeros((H, W + 8, 3), np.uint8))
+    refused(1)
     serve_next(3)
     # 2. unsupported encoding (a float image is not a camera image)
     h.publish(4 * SEC, encode_image(np.zeros((H, W), np.float32), "32FC1"), good[1])
+    refused(2)
     serve_next(5)
     # 3. garbage: data shorter than step * height says
     bad = encode_image(good[0], "rgb8")
     bad["data"] = bad["data"][:100]
     h.publish(6 * SEC, bad, good[1])
+    refused(3)
     serve_next(7)
     # 4. the model raises on one frame
     h.publish(8 * SEC, *textured_pair(marker=13))
