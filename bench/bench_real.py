@@ -30,7 +30,7 @@ pixels of a group. The data folder is an argument; it is not part of the reposit
 Usage:
     .venv/bin/python bench/bench_real.py ../shared/data [--checkpoint PATH | --checkpoint NAME=PATH ...]
         [--groups kitti2012,eth3d,middlebury2014Q,motorcycle] [--configs node,nofuse,network,realtime,sgbm]
-        [--json out.json] [--markdown out.md]
+        [--fuse-sgbm-config FILE] [--json out.json] [--markdown out.md]
 """
 from __future__ import annotations
 
@@ -73,8 +73,11 @@ def sgbm_range(pair) -> int:
     return 128
 
 
-def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict[str, Callable]:
-    """``{column label: f(pair) -> disparity}`` for every configuration x checkpoint."""
+def make_runners(configs: list[str], checkpoints: dict[str, str | None],
+                 fusion: dict[str, Any] | None = None) -> dict[str, Callable]:
+    """``{column label: f(pair) -> disparity}`` for every configuration x checkpoint; ``fusion``:
+    the engine's ``fusion`` / ``sgbm_select`` for ``node`` and ``node_bm`` (``--fuse-sgbm-config``)."""
+    fusion = fusion or {}
     from cot_stereo_ros.baselines import sgbm_disparity
     from cot_stereo_ros.engine import StereoEngine
     from cot_stereo_ros.profiles import fastest_precision
@@ -86,11 +89,11 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
             continue
         for name, ckpt in checkpoints.items():
             if cfg == "node":  # profile accurate: both views, the fill and SGBM's confident matches
-                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True)
+                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, **fusion)
             elif cfg == "node_nosel":  # the same without the census-cost choice where SGBM is not confident
                 eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, sgbm_select={"enabled": False})
             elif cfg == "node_bm":  # the same with StereoBM's matches where SGBM is not confident (both fusions)
-                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, fuse_bm=True)
+                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, fuse_bm=True, **fusion)
             elif cfg == "nofuse":  # the same without the SGBM fusion (the node's default before it)
                 eng = StereoEngine(ckpt, fill_inconsistent=True)
             elif cfg == "network":
@@ -114,20 +117,20 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None]) -> dict
 
 
 def run(data: Path, groups: list[str], configs: list[str], checkpoints: dict[str, str | None],
-        log: Callable[[str], Any] = print) -> dict[str, Any]:
+        log: Callable[[str], Any] = print, fusion: dict[str, Any] | None = None) -> dict[str, Any]:
     """Score every runner on every pair of every group; pooled metrics per group and per pair."""
     with tempfile.TemporaryDirectory() as scratch:
         folders = {g: group_folder(data, g, Path(scratch)) for g in groups}
-        return run_folders(folders, configs, checkpoints, log)
+        return run_folders(folders, configs, checkpoints, log, fusion)
 
 
 def run_folders(folders: dict[str, Path], configs: list[str], checkpoints: dict[str, str | None],
-                log: Callable[[str], Any] = print) -> dict[str, Any]:
+                log: Callable[[str], Any] = print, fusion: dict[str, Any] | None = None) -> dict[str, Any]:
     """:func:`run` on explicit ``{group name: dataset folder}``."""
     from cot_stereo_ros.datasets.readers import open_folder
     from cot_stereo_ros.metrics import combine, disparity_metrics
 
-    runners = make_runners(configs, checkpoints)
+    runners = make_runners(configs, checkpoints, fusion)
     results: dict[str, Any] = {"groups": {}, "per_pair": {}}
     for g, folder in folders.items():
         reader = open_folder(folder)
@@ -182,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--groups", default=",".join(GROUPS), help=f"comma-separated subset of {','.join(GROUPS)}")
     p.add_argument("--configs", default="node,nofuse,network,realtime,sgbm",
                    help=f"comma-separated subset of {','.join(CONFIGS)} (int8 quantises per image size: slow)")
+    p.add_argument("--fuse-sgbm-config", metavar="YAML",
+                   help="other SGBM fusion settings for node and node_bm, as disparity_node's fuse_sgbm_config")
     p.add_argument("--json", type=Path, help="write every figure (pooled and per pair) here")
     p.add_argument("--markdown", type=Path, help="write the table here")
     args = p.parse_args(argv)
@@ -195,11 +200,15 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.checkpoint or ["shipped"]:
         name, _, path = spec.rpartition("=") if "=" in spec else (Path(spec).stem, "", spec)
         checkpoints[name] = None if path == "shipped" else path
-    res = run(args.data, groups, configs, checkpoints, log=lambda s: print(s, file=sys.stderr))
+    from cot_stereo_ros.cli_common import fusion_options
+
+    res = run(args.data, groups, configs, checkpoints, log=lambda s: print(s, file=sys.stderr),
+              fusion=fusion_options(args.fuse_sgbm_config))
     table = markdown(res)
     print(table)
     if args.json:
-        args.json.write_text(json.dumps(json_safe({"checkpoints": checkpoints, **res}), indent=1))
+        args.json.write_text(json.dumps(json_safe({"checkpoints": checkpoints, "fuse_sgbm_config": args.fuse_sgbm_config,
+                                                   **res}), indent=1))
     if args.markdown:
         args.markdown.write_text(table + "\n")
     return 0
