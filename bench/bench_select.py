@@ -31,17 +31,14 @@ def camera_scenes(n: int, seed: int = 700_000) -> Iterator[tuple]:
     """(left, right, truth, valid) of ``n`` synthetic scenes as a camera delivers them (deterministic)."""
     import torch
 
-    from cot_stereo_ros.datasets.torch_datasets import image_array
     from cot_stereo_ros.synthetic.scenes import render_pair
-    from cot_stereo_ros.training.camera import CameraConfig, apply_camera
+    from cot_stereo_ros.training.camera import CameraConfig, camera_copy
 
     realism = CameraConfig.from_dict({"enabled": True})
     generator = torch.Generator().manual_seed(5)
     for i in range(n):
         s = render_pair(seed + i, {"family": "objects"} if i % 2 else None)
-        left, right = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0 for x in (s.left, s.right))
-        left, right = apply_camera(realism, left, right, generator)
-        yield image_array(left[0]), image_array(right[0]), s.disp_left, s.disp_left > 0
+        yield (*camera_copy(realism, s.left, s.right, generator), s.disp_left, s.disp_left > 0)
 
 
 def real_pairs(data: Path, scratch: Path) -> Iterator[tuple[str, tuple]]:

@@ -62,9 +62,8 @@ def synthetic_pairs(height: int, width: int, n: int = CALIBRATION_SYNTHETIC, see
     reach activations that clean renders do not (docs/EXPERIMENTS.md, "the int8 recipe")."""
     import torch
 
-    from cot_stereo_ros.datasets.torch_datasets import image_array
     from cot_stereo_ros.synthetic.scenes import render_pair
-    from cot_stereo_ros.training.camera import CameraConfig, apply_camera
+    from cot_stereo_ros.training.camera import CameraConfig, camera_copy
 
     realism = CameraConfig.from_dict({"enabled": True})
     generator = torch.Generator().manual_seed(seed)
@@ -75,9 +74,7 @@ def synthetic_pairs(height: int, width: int, n: int = CALIBRATION_SYNTHETIC, see
         s = render_pair(seed + i, cfg)
         yield s.left, s.right
         if camera:
-            left, right = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0 for x in (s.left, s.right))
-            left, right = apply_camera(realism, left, right, generator)
-            yield image_array(left[0]), image_array(right[0])
+            yield camera_copy(realism, s.left, s.right, generator)
 
 
 def folder_pairs(folders: Sequence[str | Path], height: int, width: int, limit: int | None = None) -> Iterator[tuple]:

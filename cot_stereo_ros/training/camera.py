@@ -24,6 +24,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -138,3 +139,12 @@ def apply_camera(cfg: CameraConfig, left: torch.Tensor, right: torch.Tensor,
         if jpeg[i]:
             left[i], right[i] = _jpeg(left[i], int(quality[i])), _jpeg(right[i], int(quality[i]))
     return left.to(device), right.to(device)
+
+
+def camera_copy(cfg: CameraConfig, left: np.ndarray, right: np.ndarray,
+                generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`apply_camera` on one pair of HxWx3 uint8 images (a rendered scene as a camera
+    would deliver it), uint8 in and out."""
+    lt, rt = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255.0 for x in (left, right))
+    lt, rt = apply_camera(cfg, lt, rt, generator)
+    return image_array(lt[0]), image_array(rt[0])
