@@ -296,6 +296,37 @@ def test_grown_checkpoint_adds_the_volume_context_as_the_identity(tmp_path):
         grown_model(path, channels=[16, 24])  # changes the shape of saved weights
 
 
+def test_widened_network_computes_what_the_trained_one_does():
+    from cot_stereo_ros.models.widen import widened
+
+    base, _ = load_checkpoint(default_checkpoint_path())
+    wide = widened(base, 2, seed=3).eval()
+    assert wide.config["channels"] == [2 * c for c in base.config["channels"]]
+    assert wide.config["refine_channels"] == 2 * base.config["refine_channels"]
+    assert sum(p.numel() for p in wide.parameters()) > 3 * sum(p.numel() for p in base.parameters())
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(1, 3, 64, 160, generator=g)
+    right = torch.roll(left, -6, 3) + 0.05 * torch.rand(1, 3, 64, 160, generator=g)
+    with torch.no_grad():
+        a, b = base(left, right), wide(left, right)
+    assert a.std() > 0.5  # a real estimate, not a constant
+    assert (a - b).abs().max() < 0.02 and (a - b).abs().mean() < 2e-3  # float rounding only
+    wide.train()
+    wide(left, right).mean().backward()  # the copies of a channel learn differently from step 0
+    grad = wide.ref_blocks[0].c1.weight.grad
+    half = grad.shape[0] // 2
+    assert not torch.allclose(grad[:half], grad[half:])
+
+
+def test_widening_refuses_other_backbones_and_bad_factors():
+    from cot_stereo_ros.models.widen import widened
+
+    with pytest.raises(ValueError, match="fast backbone"):
+        widened(small("leastereo"), 2)
+    with pytest.raises(ValueError, match="whole number"):
+        widened(small("fast"), 1.5)
+
+
 def test_checkpoint_missing_a_later_option_rebuilds_the_old_network(tmp_path):
     """A checkpoint written before the context stage existed has no ``context_dilations`` key:
     it must rebuild without that stage (constructor default), not with models.yaml's."""
