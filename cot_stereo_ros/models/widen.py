@@ -22,6 +22,7 @@ from .registry import build_model
 class _Dim:
     """One hidden channel dimension: the layers that write it (output rows) and read it
     (input columns at an offset)."""
+
     size: int
     producers: list[str]
     consumers: list[tuple[str, int]] = field(default_factory=list)
