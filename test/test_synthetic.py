@@ -177,6 +177,36 @@ def test_occlusion_mask_is_exactly_the_unmatched_pixels_brute_force(monkeypatch,
     np.testing.assert_array_equal(occ, bocc)
 
 
+def test_gloss_reflects_at_disparity_zero_and_leaves_the_truth():
+    """A mirror shows its environment by the direction of each pixel's ray, the same at the same
+    pixel of both views (disparity 0), while the truth stays the surface's."""
+    import dataclasses
+
+    rig = StereoRig.synthetic(f=60.0, baseline=0.5, width=96, height=48)
+    matte = dataclasses.replace(_quad([0.0, 0.0, 4.0], 8.0, 4.0, tilt=0.5), texture="proc:checker:0", density=8.0)
+    out = {g: render_surfaces([dataclasses.replace(matte, gloss=g)], rig) for g in (0.0, 0.5, 1.0)}
+    dl, dr = out[0.0][2], out[0.0][3]
+    both = (dl > 0) & (dr > 0)
+    assert both.sum() > 1000 and 6.0 < dl[both].mean() < 9.0
+    same_pixel = {g: np.abs(o[0] - o[1]).max(axis=2)[both] for g, o in out.items()}
+    for g, (_, _, gl, gr, occ) in out.items():
+        np.testing.assert_array_equal(gl, dl)
+        np.testing.assert_array_equal(gr, dr)
+        np.testing.assert_array_equal(occ, out[0.0][4])
+    assert same_pixel[0.0].mean() > 0.01  # a textured matte surface moves between the views
+    assert same_pixel[1.0].max() < 1e-5   # the mirror does not
+    np.testing.assert_allclose(same_pixel[0.5], 0.5 * same_pixel[0.0], rtol=1e-3, atol=1e-5)
+
+
+def test_gloss_changes_only_the_glossy_classes():
+    plain = render_pair(5, SMALL)
+    shiny = render_pair(5, {**SMALL, "appearance": {"gloss": {"vehicle": [0.3, 0.5], "glass": 0.7}}})
+    np.testing.assert_array_equal(shiny.disp_left, plain.disp_left)
+    np.testing.assert_array_equal(shiny.occ_left, plain.occ_left)
+    changed = np.abs(shiny.left.astype(int) - plain.left).max(axis=2) > 0
+    assert 0.001 < changed.mean() < 0.5
+
+
 def test_domains_and_config_errors():
     a = render_pair(11, SMALL)
     b = render_pair(11, SMALL, domain="shifted")

@@ -63,6 +63,7 @@ class Surface:
     decal_params: tuple = ()
     velocity: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
     closed: bool = False
+    gloss: float = 0.0  # share of a mirror reflection of the sky and ground (car paint, glass): view-dependent
 
 
 @dataclasses.dataclass
@@ -352,26 +353,65 @@ def _shade_view(layers: list[_Layer], forms: _ViewForms, ids: np.ndarray, rig: S
         px = (sky % W).astype(np.float32)
         py = (sky // W).astype(np.float32)
         r = np.stack([(px - cx) / f, (py - cy) / f, np.ones_like(px)], axis=1) @ R_cw.T.astype(np.float32)
-        horiz = np.sqrt(r[:, 0] ** 2 + r[:, 2] ** 2)
-        elev = np.arctan2(-r[:, 1], horiz)
-        az = np.arctan2(r[:, 0], r[:, 2])
-        a = np.clip(elev / 0.5, 0.0, 1.0)[:, None] ** 0.6
-        col = world.sky_horizon * (1 - a) + world.sky_top * a
-        if world.clouds and world.cloud_amount > 0:
-            sc = 600.0
-            lod = np.full(sky.size, math.log2(max(sc / f, 1e-6)) + lod_bias, np.float32)
-            ti = atlas.index[world.clouds]
-            c = _sample_atlas(atlas, (az * sc).astype(np.float32), (elev * sc * 2.5).astype(np.float32), lod,
-                              ti * atlas.max_levels, int(atlas.levels[ti]) - 1, atlas.width0[ti], atlas.height0[ti])
-            c = (c[0] / np.float32(255.0))[:, None]
-            c = c * world.cloud_amount * np.clip(elev / 0.05, 0, 1)[:, None]
-            col = col * (1 - c) + np.float32(0.95) * c
-        col = col * np.float32(min(1.2, float(world.light.mean())))
+        col = _sky_colour(r, world, atlas, f, lod_bias)
         for k in range(3):
             planes[k][sky] = col[:, k]
     if layers:
         _shade_surfaces(layers, forms, ids, planes, rig, atlas, lod_bias)
+        _reflect(layers, ids, planes, rig, world, R_cw, atlas, lod_bias)
     return cv2.merge([p.reshape(H, W) for p in planes])
+
+
+GROUND_SHADE = 0.3  # brightness of the ground that a reflected ray pointing down meets
+
+
+def _sky_colour(r: np.ndarray, world: World, atlas: TextureAtlas, f: float, lod_bias: float) -> np.ndarray:
+    """Nx3 radiance (0..1) seen along world directions ``r`` (Nx3): the sky's gradient and clouds
+    above the horizon, a grey ground below it."""
+    horiz = np.sqrt(r[:, 0] ** 2 + r[:, 2] ** 2)
+    elev = np.arctan2(-r[:, 1], horiz)
+    az = np.arctan2(r[:, 0], r[:, 2])
+    a = np.clip(elev / 0.5, 0.0, 1.0)[:, None] ** 0.6
+    col = world.sky_horizon * (1 - a) + world.sky_top * a
+    below = (elev < 0)[:, None]
+    if world.clouds and world.cloud_amount > 0:
+        sc = 600.0
+        lod = np.full(r.shape[0], math.log2(max(sc / f, 1e-6)) + lod_bias, np.float32)
+        ti = atlas.index[world.clouds]
+        c = _sample_atlas(atlas, (az * sc).astype(np.float32), (elev * sc * 2.5).astype(np.float32), lod,
+                          ti * atlas.max_levels, int(atlas.levels[ti]) - 1, atlas.width0[ti], atlas.height0[ti])
+        c = (c[0] / np.float32(255.0))[:, None]
+        ground = np.float32(GROUND_SHADE) * (np.float32(0.4) + c)  # a textured ground (reflections only)
+        c = c * world.cloud_amount * np.clip(elev / 0.05, 0, 1)[:, None]
+        col = np.where(below, ground, col * (1 - c) + np.float32(0.95) * c)
+    else:
+        col = np.where(below, np.float32(GROUND_SHADE), col)
+    return (col * np.float32(min(1.2, float(world.light.mean())))).astype(np.float32)
+
+
+def _reflect(layers: list[_Layer], ids: np.ndarray, planes: list[np.ndarray], rig: StereoRig, world: World,
+             R_cw: np.ndarray, atlas: TextureAtlas, lod_bias: float) -> None:
+    """Mix a mirror reflection of the sky and ground into glossy surfaces (``Surface.gloss``). The
+    reflected direction depends on the pixel's ray, not on the camera's position, so a reflection
+    shows at disparity 0 while its surface shows at the surface's disparity: the two views disagree
+    there, as they do on real car paint and glass. The truth stays the surface's."""
+    glossy = [i for i, L in enumerate(layers) if L.src.gloss > 0]
+    if not glossy:
+        return
+    flat = ids.ravel()
+    X, Y = _pixel_coords(rig.width, rig.height)
+    for i in glossy:
+        P = np.flatnonzero(flat == i)
+        if not P.size:
+            continue
+        r = np.stack([(X.take(P) - rig.cx) / rig.fx, (Y.take(P) - rig.cy) / rig.fy, np.ones(P.size, np.float32)], 1)
+        r /= np.linalg.norm(r, axis=1, keepdims=True)
+        n = layers[i].n.astype(np.float32)
+        r -= 2 * (r @ n)[:, None] * n[None, :]
+        env = _sky_colour(r @ R_cw.T.astype(np.float32), world, atlas, rig.fx, lod_bias)
+        g = np.float32(layers[i].src.gloss)
+        for k in range(3):
+            planes[k][P] = planes[k][P] * (1 - g) + env[:, k] * g
 
 
 @functools.lru_cache(maxsize=8)

@@ -166,7 +166,7 @@ class _Builder:
         name = names[int(rng.integers(len(names)))]
         scale = float(app.get("density_scale", {}).get(cls, 1.0))
         tint = np.clip(1.0 + rng.normal(0.0, float(app["tint_std"]), 3), 0.5, 1.5)
-        return dict(
+        mat = dict(  # the draws in this order: scenes rendered before a key was added stay as they were
             texture=name,
             density=_uni(rng, app["texture_density"]) * scale,
             rotation=float(rng.choice([0.0, 0.0, math.pi / 2, rng.uniform(-0.3, 0.3)])
@@ -175,6 +175,10 @@ class _Builder:
             colour=(tint * _uni(rng, app["brightness"])).astype(np.float32),
             saturation=_uni(rng, app["saturation"]),
         )
+        gloss = (app.get("gloss") or {}).get(cls)
+        if gloss:  # from a generator seeded by the texture offset: the scene's other draws do not move
+            mat["gloss"] = _uni(np.random.default_rng(int(mat["offset"][0] * 1e6)), gloss)
+        return mat
 
     def shade(self, normal: np.ndarray) -> np.ndarray:
         lam = max(0.0, float(np.dot(normal, self.sun)))
