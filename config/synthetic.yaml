@@ -119,7 +119,8 @@ appearance:
   gloss: {vehicle: 0, glass: 0, clutter: 0, floating: 0, building: 0}
                              # per surface class: share (or [lo, hi]) of a mirror reflection of the sky and ground,
                              # view-dependent like car paint and glass (e.g. --set "appearance.gloss.glass=[0.3, 0.8]");
-                             # 0 by default: the held-out scenes stay as they were
+                             # 0 by default: the held-out scenes stay as they were. Training on glossy scenes made
+                             # every real-set figure worse (docs/EXPERIMENTS.md, "glossy surfaces"): for robustness tests
   texture_density: [40.0, 160.0]   # texels per metre, times density_scale of the surface class
   density_scale: {building: 0.3, backdrop: 0.08, clutter: 0.5, floating: 0.6, sign: 1.0, vehicle: 0.5,
                   road: 1.0, sidewalk: 0.8, verge: 0.8, vegetation: 1.0, pole: 1.0, bark: 1.0, glass: 0.5, tyre: 1.0}
