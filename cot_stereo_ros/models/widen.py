@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from .base import StereoModel
+from .fast import FastStereo
 from .registry import build_model
 
 
@@ -81,7 +82,7 @@ def _widened_config(cfg: dict[str, Any], factor: int) -> dict[str, Any]:
 def widened(model: StereoModel, factor: int = 2, seed: int = 0) -> StereoModel:
     """A copy of the fast backbone ``model`` with every hidden width times ``factor`` that
     computes the same disparity (up to float rounding). ValueError for other backbones."""
-    if model.__class__.__name__ != "FastStereo":
+    if not isinstance(model, FastStereo):
         raise ValueError(f"widening is defined for the fast backbone, not {model.__class__.__name__}")
     if int(factor) != factor or factor < 1:
         raise ValueError(f"factor must be a whole number >= 1, got {factor}")

@@ -395,23 +395,24 @@ def _reflect(layers: list[_Layer], ids: np.ndarray, planes: list[np.ndarray], ri
     reflected direction depends on the pixel's ray, not on the camera's position, so a reflection
     shows at disparity 0 while its surface shows at the surface's disparity: the two views disagree
     there, as they do on real car paint and glass. The truth stays the surface's."""
-    glossy = [i for i, L in enumerate(layers) if L.src.gloss > 0]
-    if not glossy:
+    gloss = np.array([L.src.gloss for L in layers], np.float32)
+    if not (gloss > 0).any():
         return
     flat = ids.ravel()
+    P = np.flatnonzero(flat >= 0)
+    P = P[gloss[flat[P]] > 0]  # every glossy pixel of the view, in one batch
+    if not P.size:
+        return
+    lid = flat[P]
     X, Y = _pixel_coords(rig.width, rig.height)
-    for i in glossy:
-        P = np.flatnonzero(flat == i)
-        if not P.size:
-            continue
-        r = np.stack([(X.take(P) - rig.cx) / rig.fx, (Y.take(P) - rig.cy) / rig.fy, np.ones(P.size, np.float32)], 1)
-        r /= np.linalg.norm(r, axis=1, keepdims=True)
-        n = layers[i].n.astype(np.float32)
-        r -= 2 * (r @ n)[:, None] * n[None, :]
-        env = _sky_colour(r @ R_cw.T.astype(np.float32), world, atlas, rig.fx, lod_bias)
-        g = np.float32(layers[i].src.gloss)
-        for k in range(3):
-            planes[k][P] = planes[k][P] * (1 - g) + env[:, k] * g
+    r = np.stack([(X.take(P) - rig.cx) / rig.fx, (Y.take(P) - rig.cy) / rig.fy, np.ones(P.size, np.float32)], 1)
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    n = np.stack([L.n for L in layers]).astype(np.float32)[lid]
+    r -= 2 * (r * n).sum(1, keepdims=True) * n
+    env = _sky_colour(r @ R_cw.T.astype(np.float32), world, atlas, rig.fx, lod_bias)
+    g = gloss[lid]
+    for k in range(3):
+        planes[k][P] = planes[k][P] * (1 - g) + env[:, k] * g
 
 
 @functools.lru_cache(maxsize=8)
