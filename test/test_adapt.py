@@ -32,11 +32,29 @@ def test_confident_proxy_pixels_agree_with_the_truth(street):
     truth_ok = ok & street.valid & ~street.occ_left
     assert truth_ok.mean() > 0.1  # a useful share of the image is labelled (sky and occlusions have no truth)
     err = np.abs(d - street.disp_left)[truth_ok]
-    assert (err <= 1.0).mean() >= 0.85 and (err > 3.0).mean() <= 0.05
+    assert (err <= 1.0).mean() >= 0.85 and (err > 3.0).mean() <= 0.06
+    xs = np.arange(d.shape[1])[None, :]
+    inner = truth_ok & (xs >= 192) & (xs < d.shape[1] - 192)  # away from the columns the padding opens up
+    assert (np.abs(d - street.disp_left)[inner] > 3.0).mean() <= 0.05
     raw = np.asarray(__import__("cot_stereo_ros.baselines", fromlist=["x"]).sgbm_disparity(street.left, street.right))
     raw_err = np.abs(raw - street.disp_left)[np.isfinite(raw) & street.valid & ~street.occ_left]
     assert (err > 3.0).mean() < (raw_err > 3.0).mean()  # the tests reject more bad matches than good ones
     assert np.all(d[~ok] == 0)
+
+
+def test_confident_matches_reach_the_left_columns(street):
+    """OpenCV gives the first num_disp columns no match; the views are padded, so those columns are
+    labelled where their match lies inside the right view (and only there), as right as the rest."""
+    cfg = ProxyConfig.from_dict()
+    d, ok = proxy_labels(street.left, street.right, cfg)
+    xs = np.arange(d.shape[1], dtype=np.float32)[None, :]
+    band = ok & (xs < cfg.num_disp)
+    truth = street.valid & ~street.occ_left & (xs >= street.disp_left)
+    assert band.sum() > 0.3 * (truth & (xs < cfg.num_disp)).sum()
+    assert not np.any(ok & (xs - d < 0))
+    err = np.abs(d - street.disp_left)[band & truth]
+    assert (err > 3.0).mean() <= 0.05
+    assert ok[:, -cfg.num_disp:].mean() > 0.5 * ok[:, cfg.num_disp:-cfg.num_disp].mean()  # the mirrored check too
 
 
 def test_stricter_tests_keep_fewer_pixels(street):

@@ -307,6 +307,8 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
     fused = engine.infer(s.left, s.right).disparity
     bm, confident = bm_confident(s.left, s.right, BMConfig.from_dict())
     assert 0.1 < confident.mean() < 1.0
+    xs = np.arange(s.left.shape[1])[None, :]  # padded views: the first num_disp columns are matched too
+    assert confident[:, :BMConfig.from_dict().num_disp].mean() > 0.05 and not (confident & (xs < bm)).any()
     assert np.array_equal(fused[confident], bm[confident]) and np.array_equal(fused[~confident], plain[~confident])
     m = confident & s.valid & ~s.occ_left
     assert (np.abs(bm - s.disp_left)[m] > 3).mean() < 0.06  # its checks keep few gross errors
@@ -349,6 +351,7 @@ def test_sgbm_select_takes_sgbm_where_its_census_cost_is_clearly_lower():
     _, confident = proxy_labels(s.left, s.right, proxy)
     match, chosen = select_by_cost(plain, confident, s.left, s.right, proxy, cfg)
     assert 0.01 < chosen.mean() and not (chosen & confident).any()
+    assert (match[:, :64] >= 0).mean() > 0.5  # padded views: the first num_disp columns have a match too
     assert np.array_equal(fused[chosen], match[chosen]) and np.array_equal(fused[~chosen], before[~chosen])
     census_l, census_r = census_transform(grey(s.left)), census_transform(grey(s.right))
     cost_net, cost_match = (census_cost(census_l, census_r, d, cfg.window) for d in (plain, match))
