@@ -20,8 +20,10 @@ confident matches fused),
 (the same with StereoBM's confident matches fused), ``balanced_nobm`` (balanced without its
 StereoBM fusion), ``int8`` (the
 left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``; not in the default set:
-each image size is quantised once, about half a minute) and ``sgbm``
-(``baselines.sgbm_disparity``, KITTI-filled by the metrics). SGBM's
+each image size is quantised once, about half a minute), ``sgbm``
+(``baselines.sgbm_disparity``, KITTI-filled by the metrics; the bar every ratio is taken against:
+OpenCV's SGBM as its users run it, its first ``num_disp`` columns without a match) and
+``sgbm_padded`` (the same on views padded by the range, as the node's fusion runs it; not a bar). SGBM's
 range is the scene's ``ndisp`` from ``calib.txt`` rounded up to 16 where it is plausible (below
 half the width: Middlebury), else 128 (KITTI, ETH3D, whose calib.txt says ndisp = width).
 Metrics: ``cot_stereo_ros.metrics`` (D1 = error > 3 px and > 5 %, bad-2, EPE), pooled over the
@@ -49,8 +51,8 @@ import numpy as np
 from cot_stereo_ros.evaluate import json_safe
 
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
-CONFIGS = ("node", "node_nosel", "node_bm", "nofuse", "network", "realtime", "sgbm", "int8", "balanced", "balanced_nobm",
-           "realtime@SCALE", "realtime_bm@SCALE")
+CONFIGS = ("node", "node_nosel", "node_bm", "nofuse", "network", "realtime", "sgbm", "sgbm_padded", "int8", "balanced",
+           "balanced_nobm", "realtime@SCALE", "realtime_bm@SCALE")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
@@ -84,8 +86,9 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None],
 
     runners: dict[str, Callable] = {}
     for cfg in configs:
-        if cfg == "sgbm":
-            runners["sgbm"] = lambda p: sgbm_disparity(p.left, p.right, num_disp=sgbm_range(p))
+        if cfg in ("sgbm", "sgbm_padded"):
+            runners[cfg] = (lambda pad: lambda p: sgbm_disparity(p.left, p.right, num_disp=sgbm_range(p), pad=pad))(
+                cfg == "sgbm_padded")
             continue
         for name, ckpt in checkpoints.items():
             if cfg == "node":  # profile accurate: both views, the fill and SGBM's confident matches

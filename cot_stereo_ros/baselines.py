@@ -10,7 +10,7 @@ and range 2 px, left-right check 1 px): a fair, commonly used configuration, not
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -64,13 +64,28 @@ def sgbm_matcher(width: int, channels: int, num_disp: int = 128, block_size: int
     )
 
 
+def padded_compute(make: Callable[[int], Any], left: np.ndarray, right: np.ndarray, num_disp: int) -> np.ndarray:
+    """OpenCV's raw disparity (16x fixed point, negative: none) of ``left`` against ``right`` from the
+    matcher ``make(width)`` builds, with ``num_disp`` black columns added on the left of both views
+    and cropped off again. Unpadded, OpenCV gives the first ``num_disp`` columns no match at all
+    (and the mirrored left-right check fails the last ones); padded, every column gets one, and a
+    match that lands in the padding (x - d < 0, outside the other view) is dropped."""
+    w = left.shape[1]
+    pad = ((0, 0), (num_disp, 0)) + ((0, 0),) * (left.ndim - 2)
+    raw = make(w + num_disp).compute(np.pad(left, pad), np.pad(right, pad))[:, num_disp:]
+    outside = raw.astype(np.float32) / 16.0 > np.arange(w, dtype=np.float32)[None, :]
+    return np.where(outside, np.int16(-16), raw)
+
+
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disp: int = 128, block_size: int = 5,
-                   fill: bool = False) -> np.ndarray:
-    """OpenCV semi-global block matching (3-way) on an RGB (or grey) uint8 pair."""
+                   fill: bool = False, pad: bool = False) -> np.ndarray:
+    """OpenCV semi-global block matching (3-way) on an RGB (or grey) uint8 pair; ``pad``: on views
+    padded by the range (:func:`padded_compute`), so that the first ``num_disp`` columns are matched too."""
     left, right = _check(left, right)
     cn = 1 if left.ndim == 2 else left.shape[2]
-    m = sgbm_matcher(left.shape[1], cn, num_disp, block_size)
-    return _finish(m.compute(left, right), fill)
+    if pad:
+        return _finish(padded_compute(lambda w: sgbm_matcher(w, cn, num_disp, block_size), left, right, num_disp), fill)
+    return _finish(sgbm_matcher(left.shape[1], cn, num_disp, block_size).compute(left, right), fill)
 
 
 def bm_matcher(width: int, num_disp: int = 128, block_size: int = 15, uniqueness: int = 15,

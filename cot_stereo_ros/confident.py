@@ -16,9 +16,9 @@ section ``proxy``):
 
 How often the kept matches are right, per real set: docs/BENCHMARKS.md ("Proxy labels").
 
-Every matcher runs on views padded on the left by its range (:func:`_match`): OpenCV leaves the
-first ``num_disp`` columns of an unpadded image without any match, a sixth of a KITTI frame and a
-quarter of a Middlebury one.
+Every matcher runs on views padded on the left by its range
+(:func:`cot_stereo_ros.baselines.padded_compute`): OpenCV leaves the first ``num_disp`` columns of
+an unpadded image without any match, a sixth of a KITTI frame and a quarter of a Middlebury one.
 
 StereoBM (:class:`BMConfig`, :func:`bm_confident`; defaults: ``config/fusion.yaml``, section
 ``bm``) is the cheap matcher: one run on the grey images with OpenCV's own texture, uniqueness,
@@ -37,7 +37,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from cot_stereo_ros.baselines import bm_matcher, grey, sgbm_matcher
+from cot_stereo_ros.baselines import bm_matcher, grey, padded_compute, sgbm_matcher
 
 
 class ProxyError(ValueError):
@@ -165,8 +165,11 @@ def select_by_cost(network: np.ndarray, confident: np.ndarray, left: np.ndarray,
     left, right = _checked_pair(left, right, "sgbm_select")
     if _too_small(left, proxy.block_size):
         return _none_confident(left)
-    raw = _match(lambda width: sgbm_matcher(width, 3, proxy.num_disp, proxy.block_size, uniqueness=0,
-                                            speckle_size=0, speckle_range=0), left, right, proxy.num_disp)
+
+    def unfiltered(width: int) -> Any:
+        return sgbm_matcher(width, 3, proxy.num_disp, proxy.block_size, uniqueness=0, speckle_size=0, speckle_range=0)
+
+    raw = padded_compute(unfiltered, left, right, proxy.num_disp)
     match = raw.astype(np.float32) / 16.0
     census_l, census_r = census_transform(grey(left), cfg.census_radius), census_transform(grey(right), cfg.census_radius)
     cost_net = census_cost(census_l, census_r, network, cfg.window)
@@ -182,26 +185,16 @@ def bm_confident(left: np.ndarray, right: np.ndarray, cfg: BMConfig | None = Non
     left, right = _checked_pair(left, right, "StereoBM")
     if _too_small(left, cfg.block_size):
         return _none_confident(left)
-    raw = _match(lambda width: bm_matcher(width, cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
-                                          texture_threshold=cfg.texture_threshold, speckle_size=cfg.speckle_size,
-                                          speckle_range=cfg.speckle_range, lr_tolerance=cfg.lr_tolerance),
-                 grey(left), grey(right), cfg.num_disp)
+
+    def matcher(width: int) -> Any:
+        return bm_matcher(width, cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
+                          texture_threshold=cfg.texture_threshold, speckle_size=cfg.speckle_size,
+                          speckle_range=cfg.speckle_range, lr_tolerance=cfg.lr_tolerance)
+
+    raw = padded_compute(matcher, grey(left), grey(right), cfg.num_disp)
     d = raw.astype(np.float32) / 16.0
     ok = (raw >= 0) & (d >= max(cfg.min_disparity, 0.0))
     return np.where(ok, d, 0.0).astype(np.float32), ok
-
-
-def _match(make: Callable[[int], Any], left: np.ndarray, right: np.ndarray, num_disp: int) -> np.ndarray:
-    """OpenCV's raw disparity (16x fixed point, negative: none) of ``left`` against ``right`` from the
-    matcher ``make(width)`` builds, with ``num_disp`` black columns added on the left of both views
-    and cropped off again. Unpadded, OpenCV gives the first ``num_disp`` columns no match at all
-    (and the mirrored left-right check fails the last ones); padded, every column gets one, and a
-    match that lands in the padding (x - d < 0, outside the other view) is dropped."""
-    w = left.shape[1]
-    pad = ((0, 0), (num_disp, 0)) + ((0, 0),) * (left.ndim - 2)
-    raw = make(w + num_disp).compute(np.pad(left, pad), np.pad(right, pad))[:, num_disp:]
-    outside = raw.astype(np.float32) / 16.0 > np.arange(w, dtype=np.float32)[None, :]
-    return np.where(outside, np.int16(-16), raw)
 
 
 def _too_small(img: np.ndarray, block_size: int) -> bool:
@@ -248,12 +241,12 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
         return sgbm_matcher(width, 3, cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
                             speckle_size=cfg.speckle_size, speckle_range=cfg.speckle_range)
 
-    raw_l = _match(matcher, left, right, cfg.num_disp)
+    raw_l = padded_compute(matcher, left, right, cfg.num_disp)
     d_l = raw_l.astype(np.float32) / 16.0
     ok = raw_l >= 0
     if cfg.lr_tolerance > 0:  # the right view's disparity, by the mirrored problem
-        raw_r = _match(matcher, np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]),
-                       cfg.num_disp)[:, ::-1]
+        mirrored = np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1])
+        raw_r = padded_compute(matcher, *mirrored, cfg.num_disp)[:, ::-1]
         d_r = raw_r.astype(np.float32) / 16.0
         xs = np.arange(w, dtype=np.float32)[None, :]
         xr = np.rint(xs - d_l).astype(np.int64)

@@ -39,6 +39,16 @@ def test_baselines_mark_invalid_and_beat_a_constant(folder):
         sgbm_disparity(s.left, s.right[:-1])
 
 
+def test_padded_sgbm_matches_the_left_columns_inside_the_right_view():
+    s = render_pair(1, CFG)
+    plain, padded = (sgbm_disparity(s.left, s.right, num_disp=32, pad=pad) for pad in (False, True))
+    assert np.isnan(plain[:, :32]).all() and np.isfinite(padded[:, :32]).mean() > 0.5
+    xs = np.arange(padded.shape[1])[None, :]
+    assert not (padded > xs).any()  # no match outside the right view (NaN compares False)
+    band = np.isfinite(padded[:, :32]) & s.valid[:, :32] & ~s.occ_left[:, :32]
+    assert (np.abs(padded[:, :32] - s.disp_left[:, :32])[band] <= 3).mean() > 0.8
+
+
 def test_cli_prints_table_writes_json_and_panels(folder, tmp_path, capsys):
     out = tmp_path / "r.json"
     rc = main([str(folder), "--methods", "sgbm,bm", "--json", str(out), "--panels", str(tmp_path / "p"),
