@@ -659,7 +659,13 @@ def test_executable_answers_over_dds(ros_context, trained, tmp_path):
         deadline = time.monotonic() + 90
         stamp = 5 * SEC
         li, ri = s.rig.camera_info_fields()
-        while not got and time.monotonic() < deadline and proc.poll() is None:
+
+        # A frame whose camera_info is late (a loaded machine) is published with f = 0 by design;
+        # wait for one that had it.
+        def served() -> list[DisparityImage]:
+            return [m for m in got if m.f > 0]
+
+        while not served() and time.monotonic() < deadline and proc.poll() is None:
             stamp += 1
             hdr = make_header(stamp)
             infos["left"].publish(camera_info_msg(li, hdr))
@@ -667,11 +673,11 @@ def test_executable_answers_over_dds(ros_context, trained, tmp_path):
             pubs["left"].publish(image_msg(encode_image(s.left, "rgb8"), hdr))
             pubs["right"].publish(image_msg(encode_image(s.right, "rgb8"), hdr))
             end = time.monotonic() + 0.5
-            while not got and time.monotonic() < end:
+            while not served() and time.monotonic() < end:
                 executor.spin_once(timeout_sec=0.05)
         log.seek(0)
-        assert got, f"no disparity from the disparity_node process; its log:\n{log.read()}"
-        assert got[0].f == pytest.approx(s.rig.f) and got[0].image.width == s.left.shape[1]
+        assert served(), f"no disparity with camera_info from the disparity_node process; its log:\n{log.read()}"
+        assert served()[0].f == pytest.approx(s.rig.f) and served()[0].image.width == s.left.shape[1]
         log.seek(0)
         from cot_stereo_ros.engine import LR_BLEND
 
