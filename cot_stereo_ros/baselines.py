@@ -83,9 +83,12 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disp: int = 128, blo
     padded by the range (:func:`padded_compute`), so that the first ``num_disp`` columns are matched too."""
     left, right = _check(left, right)
     cn = 1 if left.ndim == 2 else left.shape[2]
-    if pad:
-        return _finish(padded_compute(lambda w: sgbm_matcher(w, cn, num_disp, block_size), left, right, num_disp), fill)
-    return _finish(sgbm_matcher(left.shape[1], cn, num_disp, block_size).compute(left, right), fill)
+
+    def matcher(width: int) -> cv2.StereoSGBM:
+        return sgbm_matcher(width, cn, num_disp, block_size)
+
+    raw = padded_compute(matcher, left, right, num_disp) if pad else matcher(left.shape[1]).compute(left, right)
+    return _finish(raw, fill)
 
 
 def bm_matcher(width: int, num_disp: int = 128, block_size: int = 15, uniqueness: int = 15,
