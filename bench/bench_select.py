@@ -6,8 +6,14 @@ objects scenes (alternating; seeds 700000 on) passed through ``training.camera``
 exposure, blur, JPEG), as real cameras would deliver them; with ``--data``, the real development
 groups of ``bench_real.py`` are scored too (reported, not chosen on).
 
+With ``--fill-orders``, a second table: the node as the engine runs it (profiles accurate and
+balanced) with the left-right fill before and after the fusion (``StereoEngine(fill_order=...)``),
+on the same scenes and, with ``--clean DIR``, on a folder of clean synthetic scenes (the held-out
+regression set).
+
 Usage:
     .venv/bin/python bench/bench_select.py [--pairs 40] [--data ../shared/data] [--json out.json]
+        [--fill-orders [--clean runs/synth_test]]
 """
 from __future__ import annotations
 
@@ -72,11 +78,44 @@ def score(groups: dict[str, list[tuple]], select: dict | None) -> dict[str, floa
     return out
 
 
+def fill_order_rows(scenes: dict[str, list[tuple]]) -> list[tuple[str, dict[str, float]]]:
+    """Pooled D1 per group of profiles accurate and balanced with each fill order (end to end)."""
+    from cot_stereo_ros.choices import FILL_ORDERS
+    from cot_stereo_ros.engine import StereoEngine
+    from cot_stereo_ros.metrics import combine, disparity_metrics
+    from cot_stereo_ros.profiles import fastest_precision
+
+    profiles = {"accurate": {"fuse_sgbm": True},
+                "balanced": {"fuse_bm": True, "scale": 0.8, "precision": fastest_precision("cpu")[0]}}
+    rows = []
+    for profile, options in profiles.items():
+        for order in FILL_ORDERS:
+            engine = StereoEngine(None, fill_inconsistent=True, fill_order=order, **options)
+            res = {}
+            for g, items in scenes.items():
+                stats = [disparity_metrics(engine.infer(left, right).disparity, truth, valid=valid)
+                         for left, right, truth, valid in items]
+                res[g] = combine(stats)["d1_all"]
+            rows.append((f"{profile}, fill {order} the fusion", res))
+    return rows
+
+
+def print_table(first: str, rows: list[tuple[str, dict[str, float]]], names: list[str]) -> None:
+    print(f"| {first} | " + " | ".join(f"{g} D1 %" for g in names) + " |")
+    print("|---|" + "---|" * len(names))
+    for label, res in rows:
+        print(f"| {label} | " + " | ".join(f"{res[g]:.2f}" if g in res else "" for g in names) + " |")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--pairs", type=int, default=40, help="synthetic scenes through the camera model")
     p.add_argument("--data", type=Path, help="the shared data folder: also score the real development groups")
     p.add_argument("--json", type=Path, help="write every figure here")
+    p.add_argument("--grid", action=argparse.BooleanOptionalAction, default=True,
+                   help="the census-cost choice's grid (--no-grid: only the fill orders)")
+    p.add_argument("--fill-orders", action="store_true", help="also the node end to end with each fill order")
+    p.add_argument("--clean", type=Path, help="with --fill-orders: a folder of clean synthetic scenes, scored too")
     args = p.parse_args(argv)
     from tqdm import tqdm
 
@@ -95,17 +134,27 @@ def main(argv: list[str] | None = None) -> int:
         if args.data:
             for g, pair in tqdm(real_pairs(args.data, Path(scratch)), desc="real", file=sys.stderr):
                 groups.setdefault(g, []).append(prepared(*pair))
-    rows = [("off", score(groups, None))]
-    for window in WINDOWS:
+    rows = [("off", score(groups, None))] if args.grid else []
+    for window in WINDOWS if args.grid else ():
         for ratio in RATIOS:
             rows.append((f"window {window}, ratio {ratio}", score(groups, {"window": window, "ratio": ratio})))
     names = list(groups)
-    print("| choice | " + " | ".join(f"{g} D1 %" for g in names) + " |")
-    print("|---|" + "---|" * len(names))
-    for label, res in rows:
-        print(f"| {label} | " + " | ".join(f"{res[g]:.2f}" for g in names) + " |")
+    if rows:
+        print_table("choice", rows, names)
+    figures = {label: res for label, res in rows}
+    if args.fill_orders:
+        scenes = {g: [item[:4] for item in items] for g, items in groups.items()}
+        if args.clean:
+            from cot_stereo_ros.datasets.readers import open_folder
+
+            reader = open_folder(args.clean)
+            scenes["clean"] = [(p.left, p.right, p.disp, p.valid) for p in (reader[i] for i in range(len(reader)))]
+        order_rows = fill_order_rows(scenes)
+        print()
+        print_table("node", order_rows, list(scenes))
+        figures.update({label: res for label, res in order_rows})
     if args.json:
-        args.json.write_text(json.dumps({label: res for label, res in rows}, indent=1))
+        args.json.write_text(json.dumps(figures, indent=1))
     return 0
 
 

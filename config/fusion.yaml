@@ -4,6 +4,10 @@
 # fuse_bm (profile balanced) uses OpenCV StereoBM on the grey images, one run with its own checks, below.
 # The settings were chosen on the 20 held-out synthetic street scenes (docs/EXPERIMENTS.md, "StereoBM's
 # confident matches"); the real development set only reports them.
+# With the left-right fill (fill_inconsistent): "after" fills the network's inconsistent pixels once the
+# confident matches are in place, so that they are fill sources too; "before" fills from the network's
+# consistent pixels alone (docs/EXPERIMENTS.md, "the left-right fill after the fusion").
+fill_order: after
 bm:
   num_disp: 192           # StereoBM range (a multiple of 16; cut to the image width)
   block_size: 7           # odd, 5..255 (7 beat 5, 9, 11 and 15 on the synthetic scenes)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .choices import BACKENDS, OCCLUSION, PRECISIONS
+from .choices import BACKENDS, FILL_ORDERS, OCCLUSION, PRECISIONS
 from .metrics import kitti_fill
 from .models import StereoModel
 from .occlusion import estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
@@ -210,6 +210,10 @@ class StereoEngine:
     unfiltered match still replaces the network's disparity when its census cost is clearly lower
     (:func:`.confident.select_by_cost`, a third SGBM run; ``sgbm_select`` = overrides of
     config/fusion.yaml's ``sgbm_select`` section, e.g. ``{"enabled": False}``).
+    ``fill_order`` (with ``fill_inconsistent`` and a fusion): "after" fills the network's
+    inconsistent pixels once the confident matches are in place, so that they are fill sources too;
+    "before" fills from the network's consistent pixels alone and fuses afterwards; None: the
+    shipped ``fill_order`` of config/fusion.yaml.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
@@ -217,7 +221,8 @@ class StereoEngine:
                  occlusion: str = "range", onnx_path: str | os.PathLike | None = None,
                  fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto",
                  fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None, fuse_bm: bool = False,
-                 bm_fusion: Mapping[str, Any] | None = None, sgbm_select: Mapping[str, Any] | None = None) -> None:
+                 bm_fusion: Mapping[str, Any] | None = None, sgbm_select: Mapping[str, Any] | None = None,
+                 fill_order: str | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -236,6 +241,9 @@ class StereoEngine:
             if not isinstance(value, bool):
                 raise ValueError(f"{name} must be True or False, got {value!r}")
         self.fuse_sgbm, self.fuse_bm, self.fusion, self.bm_fusion = fuse_sgbm, fuse_bm, None, None
+        self.fill_order = shipped_fill_order() if fill_order is None else fill_order
+        if self.fill_order not in FILL_ORDERS:
+            raise ValueError(f"unknown fill_order {self.fill_order!r} (known: {', '.join(FILL_ORDERS)})")
         self.selection = None  # confident.SelectConfig of fuse_sgbm
         self.fused_share: float | None = None  # share of the last output's pixels taken from the classical matchers
         if fuse_sgbm or fusion is not None or sgbm_select is not None:
@@ -385,16 +393,25 @@ class StereoEngine:
             else:
                 d_left = self._run(lt, rt).float().cpu()
         disp_np = d_left[:, 0].numpy().astype(np.float32, copy=False)
+        fusing = self.fuse_sgbm or self.fuse_bm
+        to_fill = None  # the consistent mask, where the fill waits for the fusion
         if self.fill_inconsistent:
             fused, consistent = fuse_left_right(d_left, d_right, self.lr_blend)
-            disp_np = np.stack([kitti_fill(d, ok) for d, ok in zip(fused[:, 0].numpy(), consistent[:, 0].numpy())])
+            disp_np, consistent_np = fused[:, 0].numpy(), consistent[:, 0].numpy()
+            if fusing and self.fill_order == "after":
+                to_fill = consistent_np
+            else:
+                disp_np = np.stack([kitti_fill(d, ok) for d, ok in zip(disp_np, consistent_np)])
         occ_np = occ[:, 0].numpy().astype(np.float32, copy=False) if occ is not None else None
         if (hs, ws) != (h, w):
             disp_np = _resize_batch(disp_np, w, h, cv2.INTER_LINEAR) * np.float32(w / ws)
             if occ_np is not None:
                 occ_np = np.clip(_resize_batch(occ_np, w, h, cv2.INTER_LINEAR), 0.0, 1.0)
-        if self.fuse_sgbm or self.fuse_bm:
-            fused = [self._fused(d, lf, rf) for d, lf, rf in zip(disp_np, *full)]
+            if to_fill is not None:
+                to_fill = _resize_batch(to_fill.astype(np.uint8), w, h, cv2.INTER_NEAREST).astype(bool)
+        if fusing:
+            fills = [None] * n if to_fill is None else list(to_fill)
+            fused = [self._fused(d, lf, rf, ok) for d, lf, rf, ok in zip(disp_np, *full, fills)]
             disp_np = np.stack([d for d, _ in fused])
             self.fused_share = float(np.mean([share for _, share in fused]))
         if not batched:
@@ -402,10 +419,13 @@ class StereoEngine:
             occ_np = occ_np[0] if occ_np is not None else None
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
 
-    def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, float]:
+    def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray,
+               consistent: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """``disp`` with the classical matchers' confident matches in their place (``fuse_sgbm``
-        first, then ``fuse_bm`` where SGBM is not confident; then SGBM's unfiltered match where its
-        census cost is clearly lower), and the share of pixels they took."""
+        first, then ``fuse_bm`` where SGBM is not confident), the pixels neither ``consistent`` nor
+        matched filled from their row neighbours (``consistent`` None: ``disp`` is filled already),
+        then SGBM's unfiltered match where its census cost is clearly lower than the network's
+        (filled) disparity's; and the share of pixels the matchers took."""
         from .confident import bm_confident, proxy_labels, select_by_cost
 
         out, taken = disp, np.zeros(disp.shape, bool)
@@ -413,10 +433,20 @@ class StereoEngine:
             if on:  # StereoBM first, so that SGBM's matches overwrite it where both are confident
                 matched, confident = match(left, right, cfg)
                 out, taken = np.where(confident, matched, out), taken | confident
-        if self.fuse_sgbm and self.selection.enabled:
-            match, chosen = select_by_cost(disp, taken, left, right, self.fusion, self.selection)
+        if consistent is not None:
+            out = kitti_fill(out, consistent | taken)
+        if self.fuse_sgbm and self.selection.enabled:  # SGBM's match is weighed against the network's own map
+            network = disp if consistent is None else kitti_fill(disp, consistent)
+            match, chosen = select_by_cost(network, taken, left, right, self.fusion, self.selection)
             out, taken = np.where(chosen, match, out), taken | chosen
         return out.astype(np.float32, copy=False), float(taken.mean())
+
+
+def shipped_fill_order() -> str:
+    """config/fusion.yaml's ``fill_order``: whether the left-right fill runs "after" the fusion or "before" it."""
+    from .config import config_path, load_yaml
+
+    return str(load_yaml(config_path("fusion.yaml"))["fill_order"])
 
 
 def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:

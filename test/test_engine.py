@@ -376,3 +376,45 @@ def test_fusion_on_images_too_small_for_the_matchers_keeps_the_network(shape):
     plain = StereoEngine(_Const(), occlusion="none").infer(left, right).disparity
     for opts in ({"fuse_sgbm": True}, {"fuse_bm": True}):
         np.testing.assert_array_equal(StereoEngine(_Const(), occlusion="none", **opts).infer(left, right).disparity, plain)
+
+
+def test_fill_order_after_makes_the_confident_matches_fill_sources(monkeypatch):
+    import cot_stereo_ros.confident as confident_module
+    from cot_stereo_ros.metrics import kitti_fill
+
+    h, w = 4, 12
+    left = right = np.zeros((h, w, 3), np.uint8)
+    network = np.full((h, w), 30.0, np.float32)  # a near surface everywhere ...
+    consistent = np.ones((h, w), bool)
+    consistent[:, 4:8] = False  # ... that the right view does not confirm in a band
+    matched = np.full((h, w), 5.0, np.float32)
+    sure = np.zeros((h, w), bool)
+    sure[:, 8:] = True  # SGBM: confident background right of the band
+    monkeypatch.setattr(confident_module, "proxy_labels", lambda left, right, cfg=None: (matched, sure))
+    after = StereoEngine(_Const(), fuse_sgbm=True, sgbm_select={"enabled": False}, fill_order="after")
+    out, share = after._fused(network, left, right, consistent)
+    assert np.all(out[:, :4] == 30) and np.all(out[:, 4:] == 5)  # the band takes the background beside it
+    assert share == pytest.approx(sure.mean())
+    before = StereoEngine(_Const(), fuse_sgbm=True, sgbm_select={"enabled": False}, fill_order="before")
+    out, _ = before._fused(kitti_fill(network, consistent), left, right)
+    assert np.all(out[:, :8] == 30) and np.all(out[:, 8:] == 5)  # filled from the network alone
+    with pytest.raises(ValueError, match="unknown fill_order 'late' .known: after, before"):
+        StereoEngine(_Const(), fill_order="late")
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.5])
+def test_fill_order_after_runs_at_every_scale_and_batch(scale):
+    from cot_stereo_ros.synthetic.scenes import render_pair
+
+    s = render_pair(3, {"render_scale": 0.3})
+    outs = {}
+    for order in ("after", "before"):
+        engine = StereoEngine(_Const(), fill_inconsistent=True, fuse_sgbm=True, fusion={"num_disp": 64},
+                              scale=scale, fill_order=order)
+        outs[order] = engine.infer(np.stack([s.left, s.left]), np.stack([s.right, s.right])).disparity
+        assert outs[order].shape == (2, *s.left.shape[:2]) and np.isfinite(outs[order]).all()
+        assert np.array_equal(outs[order][0], outs[order][1])
+    plain = StereoEngine(_Const(), fill_inconsistent=True, scale=scale).infer(s.left, s.right).disparity
+    for order in ("after", "before"):  # without a fusion the order changes nothing
+        alone = StereoEngine(_Const(), fill_inconsistent=True, scale=scale, fill_order=order)
+        assert np.array_equal(alone.infer(s.left, s.right).disparity, plain)
