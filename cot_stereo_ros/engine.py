@@ -317,6 +317,8 @@ class StereoEngine:
         fuse = f"; confident {self.fused_matchers} matches fused" if self.fused_matchers else ""
         if self.fuse_sgbm and self.selection.enabled:
             fuse += ", SGBM's unfiltered match where its census cost is lower"
+        if fuse and self.fill_inconsistent:
+            fuse += f", the fill {self.fill_order} the fusion"
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")

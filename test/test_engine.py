@@ -398,6 +398,9 @@ def test_fill_order_after_makes_the_confident_matches_fill_sources(monkeypatch):
     before = StereoEngine(_Const(), fuse_sgbm=True, sgbm_select={"enabled": False}, fill_order="before")
     out, _ = before._fused(kitti_fill(network, consistent), left, right)
     assert np.all(out[:, :8] == 30) and np.all(out[:, 8:] == 5)  # filled from the network alone
+    assert "the fill after the fusion" not in after.describe()  # no fill asked for
+    filled = StereoEngine(_Const(), fill_inconsistent=True, fuse_sgbm=True, fill_order="before")
+    assert "the fill before the fusion" in filled.describe()
     with pytest.raises(ValueError, match="unknown fill_order 'late' .known: after, before"):
         StereoEngine(_Const(), fill_order="late")
 
