@@ -360,15 +360,18 @@ class StereoEngine:
 
     def calibrate_scale(self, left: np.ndarray, right: np.ndarray, runs: int = 3) -> tuple[float, dict[str, Any]]:
         """Set ``scale`` to the largest of ``profiles.REALTIME_SCALES`` at which one view of this pair
-        takes no longer than OpenCV SGBM on it (the realtime profile); returns (scale, timings)."""
-        from .baselines import sgbm_disparity
+        takes no longer than OpenCV SGBM on it (the realtime profile); returns (scale, timings).
+        SGBM runs on the grey images, as stereo_image_proc and ``bench/bench_latency.py`` run it
+        (on the three colour channels it takes 1.2-1.4x as long)."""
+        from .baselines import grey, sgbm_disparity
         from .profiles import pick_realtime_scale
 
         def network(scale: float) -> None:
             self.scale = float(scale)
             self.infer(left, right, occlusion=False)
 
-        scale, timing = pick_realtime_scale(network, lambda: sgbm_disparity(left, right), runs=runs)
+        grey_left, grey_right = grey(left), grey(right)
+        scale, timing = pick_realtime_scale(network, lambda: sgbm_disparity(grey_left, grey_right), runs=runs)
         self.scale = float(scale)
         return scale, timing
 

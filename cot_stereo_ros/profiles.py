@@ -12,8 +12,9 @@ passed at start-up, a CLI flag) overrides the profile's value:
 - *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
   1.1-1.3x faster at the same accuracy, docs/EXPERIMENTS.md), fp32 otherwise.
 - *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which the network's one-view
-  pass takes no longer than OpenCV SGBM on the same frame, measured once on the first frame
-  (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.
+  pass takes no longer than OpenCV SGBM on the same frame, measured once on the first frame in
+  alternating blocks (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the
+  measurement.
 - ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
   they pass the proxy labels' tests, and its unfiltered match elsewhere where its census cost is
   clearly lower (``StereoEngine(fuse_sgbm=True)``; three SGBM runs per pair).
@@ -127,17 +128,31 @@ def _median_time(fn: Callable[[], Any], runs: int, timer: Callable[[], float]) -
 
 def pick_realtime_scale(run_network: Callable[[float], Any], run_sgbm: Callable[[], Any], runs: int = 3,
                         scales: Iterable[float] = REALTIME_SCALES,
-                        timer: Callable[[], float] = time.perf_counter) -> tuple[float, dict[str, Any]]:
+                        timer: Callable[[], float] = time.perf_counter, rounds: int = 3) -> tuple[float, dict[str, Any]]:
     """The largest scale whose one-view pass (``run_network(scale)``) takes at most SGBM's time
-    (``run_sgbm()``), medians of ``runs`` after one warm-up each; the smallest scale if none does.
-    Returns (scale, {"sgbm_s": ..., "network_s": {scale: s}})."""
+    (``run_sgbm()``); the smallest scale if none does. Per scale, after one warm-up of each,
+    ``rounds`` rounds of ``runs`` SGBM runs then ``runs`` network runs; the verdict is the median
+    over rounds of the two blocks' ratio, so that the host's drift between rounds cancels (the
+    protocol of ``bench/bench_latency.py``). Returns (scale, {"sgbm_s": median SGBM time,
+    "network_s": {scale: median time}, "ratio": {scale: median ratio}})."""
     scales = sorted(scales, reverse=True)
+    if not scales:
+        raise ValueError("pick_realtime_scale needs at least one scale")
     run_sgbm()
-    sgbm = _median_time(run_sgbm, runs, timer)
+    sgbm_times: list[float] = []
     timings: dict[float, float] = {}
+    ratios: dict[float, float] = {}
     for s in scales:
         run_network(s)
-        timings[s] = _median_time(lambda: run_network(s), runs, timer)
-        if timings[s] <= sgbm:
-            return s, {"sgbm_s": sgbm, "network_s": timings}
-    return scales[-1], {"sgbm_s": sgbm, "network_s": timings}
+        blocks = []
+        for _ in range(max(1, rounds)):
+            sgbm = _median_time(run_sgbm, runs, timer)
+            network = _median_time(lambda: run_network(s), runs, timer)
+            sgbm_times.append(sgbm)
+            blocks.append((network, network / sgbm if sgbm > 0 else float("inf")))
+        timings[s] = statistics.median(t for t, _ in blocks)
+        ratios[s] = statistics.median(r for _, r in blocks)
+        if ratios[s] <= 1.0:
+            break
+    chosen = s if ratios[s] <= 1.0 else scales[-1]
+    return chosen, {"sgbm_s": statistics.median(sgbm_times), "network_s": timings, "ratio": ratios}

@@ -81,6 +81,26 @@ def test_realtime_scale_is_the_largest_that_meets_sgbm():
     assert pick_realtime_scale(slow, lambda: None, runs=1, timer=lambda: clock[0])[0] == 0.5  # none meets SGBM
 
 
+def test_realtime_scale_is_not_fooled_by_one_fast_moment_of_sgbm():
+    """The host is twice as fast for SGBM's first block only: the median over rounds of the blocks'
+    ratios still accepts the scale that meets SGBM's usual time (one SGBM figure would not)."""
+    clock = [0.0]
+    sgbm_blocks = [0]
+
+    def network(s):
+        clock[0] += {1.0: 0.012, 0.9: 0.010}.get(s, 0.007)
+
+    def sgbm():
+        clock[0] += 0.004 if sgbm_blocks[0] < 3 else 0.008  # the warm-up and the first block of 2 runs are fast
+        sgbm_blocks[0] += 1
+
+    scale, timing = pick_realtime_scale(network, sgbm, runs=2, rounds=3, timer=lambda: clock[0])
+    assert scale == 0.8 and timing["ratio"][0.8] == pytest.approx(0.875)
+    assert timing["ratio"][1.0] > 1.0 and timing["network_s"][0.9] == pytest.approx(0.010)
+    with pytest.raises(ValueError, match="at least one scale"):
+        pick_realtime_scale(network, sgbm, scales=())
+
+
 def test_node_profile_parameter_resolves_with_explicit_overrides(ros_context):
     pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter

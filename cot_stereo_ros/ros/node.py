@@ -583,7 +583,8 @@ class DisparityNode(Node):
             settings = self._settings
             self.get_logger().info(
                 f"profile realtime: scale {scale:g} on {left.shape[1]}x{left.shape[0]} frames (one view "
-                f"{1e3 * timing['network_s'][scale]:.0f} ms vs SGBM {1e3 * timing['sgbm_s']:.0f} ms, medians on this CPU)")
+                f"{1e3 * timing['network_s'][scale]:.0f} ms vs SGBM {1e3 * timing['sgbm_s']:.0f} ms, ratio "
+                f"{timing['ratio'][scale]:.2f}: medians of alternating blocks on this CPU)")
         need_occ = "occlusion" in wanted or settings.options.mask_occluded
         t0 = time.monotonic()
         if self._engine_takes_occlusion:
