@@ -449,9 +449,13 @@ class StereoEngine:
 
 def shipped_fill_order() -> str:
     """config/fusion.yaml's ``fill_order``: whether the left-right fill runs "after" the fusion or "before" it."""
-    from .config import config_path, load_yaml
+    from .config import ConfigError, config_path, load_yaml
 
-    return str(load_yaml(config_path("fusion.yaml"))["fill_order"])
+    path = config_path("fusion.yaml")
+    order = load_yaml(path).get("fill_order")
+    if order not in FILL_ORDERS:
+        raise ConfigError(f"{path}: fill_order must be one of {', '.join(FILL_ORDERS)}, got {order!r}")
+    return str(order)
 
 
 def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:

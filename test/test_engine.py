@@ -421,3 +421,19 @@ def test_fill_order_after_runs_at_every_scale_and_batch(scale):
     for order in ("after", "before"):  # without a fusion the order changes nothing
         alone = StereoEngine(_Const(), fill_inconsistent=True, scale=scale, fill_order=order)
         assert np.array_equal(alone.infer(s.left, s.right).disparity, plain)
+
+
+def test_a_broken_fill_order_in_the_shipped_config_is_one_clear_error(monkeypatch, tmp_path):
+    import cot_stereo_ros.config as config
+    from cot_stereo_ros.config import ConfigError
+    from cot_stereo_ros.engine import shipped_fill_order
+
+    assert shipped_fill_order() in ("after", "before")
+    broken = tmp_path / "fusion.yaml"
+    broken.write_text("fill_order: sideways\n")
+    monkeypatch.setattr(config, "config_path", lambda name: broken)
+    with pytest.raises(ConfigError, match="fill_order must be one of after, before, got 'sideways'"):
+        shipped_fill_order()
+    broken.write_text("bm: {}\n")
+    with pytest.raises(ConfigError, match="got None"):
+        StereoEngine(_Const(), fill_inconsistent=True, fuse_sgbm=True)
