@@ -12,8 +12,9 @@ passed at start-up, a CLI flag) overrides the profile's value:
 - *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
   1.1-1.3x faster at the same accuracy, docs/EXPERIMENTS.md), fp32 otherwise.
 - *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which the network's one-view
-  pass takes no longer than OpenCV SGBM on the same frame, measured once on the first frame in
-  alternating blocks (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the
+  pass takes at most :data:`REALTIME_BUDGET` (0.9) of OpenCV SGBM's time on the same frame (grey),
+  measured once on the first frame in alternating blocks (:func:`pick_realtime_scale`); 0.5 if
+  none does. A fixed ``scale`` skips the
   measurement.
 - ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
   they pass the proxy labels' tests, and its unfiltered match elsewhere where its census cost is
@@ -35,6 +36,9 @@ from typing import Any, Callable, Iterable, Mapping
 PROFILES = ("accurate", "balanced", "realtime")
 KEYS = ("scale", "precision", "fill_inconsistent", "occlusion", "fuse_sgbm", "fuse_bm")
 REALTIME_SCALES = (1.0, 0.9, 0.8, 0.75, 0.7, 0.6, 0.5)
+# The one-view pass may take this share of SGBM's time at start-up: a margin for the host's noise, which
+# moved the start-up ratio by 10-25 % against bench_latency's multi-round figure (docs/BENCHMARKS.md, "Node").
+REALTIME_BUDGET = 0.9
 _TABLE: dict[str, dict[str, Any]] = {
     "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range", "fuse_sgbm": True,
                  "fuse_bm": False},
@@ -128,9 +132,10 @@ def _median_time(fn: Callable[[], Any], runs: int, timer: Callable[[], float]) -
 
 def pick_realtime_scale(run_network: Callable[[float], Any], run_sgbm: Callable[[], Any], runs: int = 3,
                         scales: Iterable[float] = REALTIME_SCALES,
-                        timer: Callable[[], float] = time.perf_counter, rounds: int = 3) -> tuple[float, dict[str, Any]]:
-    """The largest scale whose one-view pass (``run_network(scale)``) takes at most SGBM's time
-    (``run_sgbm()``); the smallest scale if none does. Per scale, after one warm-up of each,
+                        timer: Callable[[], float] = time.perf_counter, rounds: int = 3,
+                        budget: float = REALTIME_BUDGET) -> tuple[float, dict[str, Any]]:
+    """The largest scale whose one-view pass (``run_network(scale)``) takes at most ``budget``
+    times SGBM's time (``run_sgbm()``); the smallest scale if none does. Per scale, after one warm-up of each,
     ``rounds`` rounds of ``runs`` SGBM runs then ``runs`` network runs; the verdict is the median
     over rounds of the two blocks' ratio, so that the host's drift between rounds cancels (the
     protocol of ``bench/bench_latency.py``). Returns (scale, {"sgbm_s": median SGBM time,
@@ -152,7 +157,7 @@ def pick_realtime_scale(run_network: Callable[[float], Any], run_sgbm: Callable[
             blocks.append((network, network / sgbm if sgbm > 0 else float("inf")))
         timings[s] = statistics.median(t for t, _ in blocks)
         ratios[s] = statistics.median(r for _, r in blocks)
-        if ratios[s] <= 1.0:
+        if ratios[s] <= budget:
             break
-    chosen = s if ratios[s] <= 1.0 else scales[-1]
+    chosen = s if ratios[s] <= budget else scales[-1]
     return chosen, {"sgbm_s": statistics.median(sgbm_times), "network_s": timings, "ratio": ratios}

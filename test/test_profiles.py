@@ -74,6 +74,7 @@ def test_realtime_scale_is_the_largest_that_meets_sgbm():
     scale, timing = pick_realtime_scale(network, sgbm, runs=2, timer=lambda: clock[0])
     assert scale == 0.8 and set(timing["network_s"]) == {1.0, 0.9, 0.8} and 0.75 not in calls
     assert timing["sgbm_s"] == pytest.approx(0.008) and timing["network_s"][0.8] == pytest.approx(0.007)
+    assert pick_realtime_scale(network, sgbm, runs=2, timer=lambda: clock[0], budget=0.85)[0] == 0.75  # 0.875 > 0.85
 
     def slow(s):
         clock[0] += 0.004
