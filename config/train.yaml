@@ -44,7 +44,8 @@ optim:
   betas: [0.9, 0.999]
   weight_decay: 0.0
   ema: null             # decay of a moving average of the weights (e.g. 0.98), validated and saved instead; null: off
-augment:                # cot_stereo_ros.training.augment.AugmentConfig
+augment:                # cot_stereo_ros.training.augment.AugmentConfig: the transform of L_da (co-teaching and single
+                        # modes); supervised batches do not use it (their realism is the camera section)
   spatial: true
   scale: [0.8, 1.25]    # log-uniform shared zoom (in and out: see augment.py)
   aspect: 0.05
