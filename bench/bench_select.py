@@ -83,14 +83,12 @@ def fill_order_rows(scenes: dict[str, list[tuple]]) -> list[tuple[str, dict[str,
     from cot_stereo_ros.choices import FILL_ORDERS
     from cot_stereo_ros.engine import StereoEngine
     from cot_stereo_ros.metrics import combine, disparity_metrics
-    from cot_stereo_ros.profiles import fastest_precision
+    from cot_stereo_ros.profiles import resolve_profile
 
-    profiles = {"accurate": {"fuse_sgbm": True},
-                "balanced": {"fuse_bm": True, "scale": 0.8, "precision": fastest_precision("cpu")[0]}}
     rows = []
-    for profile, options in profiles.items():
+    for profile in ("accurate", "balanced"):  # the profiles' own settings (profiles.resolve_profile)
         for order in FILL_ORDERS:
-            engine = StereoEngine(None, fill_inconsistent=True, fill_order=order, **options)
+            engine = StereoEngine(None, fill_order=order, **resolve_profile(profile).settings)
             res = {}
             for g, items in scenes.items():
                 stats = [disparity_metrics(engine.infer(left, right).disparity, truth, valid=valid)

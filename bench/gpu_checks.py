@@ -3,7 +3,7 @@
 1. ``inference``: ``StereoEngine`` on CUDA in fp32 and fp16 (autocast), the fast backbone and
    LEAStereo, on synthetic street scenes rendered here at 1242x375: median latency (synchronised),
    peak GPU memory, D1 / EPE against the truth, and how far fp16 is from fp32 (max and mean |d|
-   difference, D1 difference). OpenCV SGBM on the same pairs (CPU) is timed for the ratio.
+   difference, D1 difference). OpenCV SGBM on the same pairs (CPU, grey) is timed for the ratio.
 2. ``ddp``: two or more processes under torchrun on as many GPUs (nccl), a few training steps:
    every rank must end with the same weights and report the backend the trainer chose (the gloo
    twin is a test). Skipped, with a line saying so, on a machine with one GPU: nccl needs a GPU
@@ -59,14 +59,15 @@ def inference(args: argparse.Namespace, deadline: float) -> list[dict[str, Any]]
     """fp32 and fp16 engines per backbone on ``args.pairs`` synthetic scenes; one row each."""
     import torch
 
-    from cot_stereo_ros.baselines import sgbm_disparity
+    from cot_stereo_ros.baselines import grey, sgbm_disparity
     from cot_stereo_ros.engine import StereoEngine
     from cot_stereo_ros.metrics import combine, disparity_metrics
     from cot_stereo_ros.models import build_model
     from cot_stereo_ros.synthetic.scenes import render_pair
 
     scenes = [render_pair(100_000 + i) for i in range(args.pairs)]
-    sgbm_ms = statistics.median(_median_ms(lambda s=s: sgbm_disparity(s.left, s.right), 3, "cpu") for s in scenes[:3])
+    sgbm_ms = statistics.median(_median_ms(lambda s=s: sgbm_disparity(grey(s.left), grey(s.right)), 3, "cpu")
+                                for s in scenes[:3])  # on grey images, as stereo_image_proc and bench_latency run it
     precisions = ["fp32", "fp16"] if args.device.startswith("cuda") else ["fp32"]
     rows = []
     for backbone in args.backbones:

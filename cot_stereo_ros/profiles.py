@@ -14,8 +14,7 @@ passed at start-up, a CLI flag) overrides the profile's value:
 - *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which the network's one-view
   pass takes at most :data:`REALTIME_BUDGET` (0.9) of OpenCV SGBM's time on the same frame (grey),
   measured once on the first frame in alternating blocks (:func:`pick_realtime_scale`); 0.5 if
-  none does. A fixed ``scale`` skips the
-  measurement.
+  none does. A fixed ``scale`` skips the measurement.
 - ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
   they pass the proxy labels' tests, and its unfiltered match elsewhere where its census cost is
   clearly lower (``StereoEngine(fuse_sgbm=True)``; three SGBM runs per pair).
@@ -135,8 +134,8 @@ def pick_realtime_scale(run_network: Callable[[float], Any], run_sgbm: Callable[
                         timer: Callable[[], float] = time.perf_counter, rounds: int = 3,
                         budget: float = REALTIME_BUDGET) -> tuple[float, dict[str, Any]]:
     """The largest scale whose one-view pass (``run_network(scale)``) takes at most ``budget``
-    times SGBM's time (``run_sgbm()``); the smallest scale if none does. Per scale, after one warm-up of each,
-    ``rounds`` rounds of ``runs`` SGBM runs then ``runs`` network runs; the verdict is the median
+    times SGBM's time (``run_sgbm()``); the smallest scale if none does. Per scale, after one
+    warm-up of each, ``rounds`` rounds of ``runs`` SGBM runs then ``runs`` network runs; the verdict is the median
     over rounds of the two blocks' ratio, so that the host's drift between rounds cancels (the
     protocol of ``bench/bench_latency.py``). Returns (scale, {"sgbm_s": median SGBM time,
     "network_s": {scale: median time}, "ratio": {scale: median ratio}})."""
