@@ -83,6 +83,9 @@ data:
   batch_size: 4         # pairs per process and step
   crop: [256, 512]      # random shared crop (H, W) of both views; null: full images
   workers: 2            # DataLoader worker processes (0: load in the training process)
+  zoom: null            # [low, high]: each sample resized by a log-uniform factor before its crop, disparity
+                        # scaled with it (cot_stereo_ros.training.zoom; raised where the crop would not fit); null: off
+  zoom_stretch: 0.0     # x and y factors differ by up to this (sx = s * a, sy = s / a, a in [1 / (1 + v), 1 + v])
 budget:
   time_s: null          # stop after this many seconds of this invocation (null: no limit)
   steps: null           # stop at this global step (null: T_max)

@@ -174,3 +174,46 @@ def test_camera_realism_off_is_the_identity_and_bad_settings_fail():
         CameraConfig.from_dict({"jpeg_quality": [90, 10]})
     with pytest.raises(CameraError, match="unknown camera key"):
         CameraConfig.from_dict({"gray_prob": 0.1})
+
+
+@pytest.mark.parametrize("sx, sy", [(0.7, 0.7), (1.3, 1.2), (0.75, 0.85)])
+def test_zoom_keeps_the_stereo_geometry(sx, sy):
+    """A zoomed sample's truth (nearest, times the realised sx) warps its right view onto its left
+    view, far better than the unscaled truth; masks stay masks."""
+    from cot_stereo_ros.training.zoom import zoom_sample
+
+    left, right, d_left, _ = slanted_plane(batch=1)
+    sample = {"left": left[0], "right": right[0], "disp": d_left[0], "valid": torch.ones_like(d_left[0], dtype=torch.bool)}
+    z = zoom_sample(sample, sx, sy)
+    h, w = z["left"].shape[-2:]
+    assert (h, w) == (round(H * sy), round(W * sx)) and z["valid"].dtype == torch.bool and z["valid"].all()
+    realised = w / W
+    assert float(z["disp"].max()) == pytest.approx(float(d_left.max()) * realised, rel=0.05)
+    valid = z["valid"][None]
+    good = _err(z["left"][None], z["right"][None], z["disp"][None], valid)
+    bad = _err(z["left"][None], z["right"][None], z["disp"][None] / realised + (2.0 if abs(realised - 1) < 0.2 else 0.0), valid)
+    assert good < 0.03 and good < 0.3 * bad, (good, bad)
+
+
+def test_zoom_draw_fits_the_crop_and_crop_dataset_is_reproducible():
+    import numpy as np
+
+    from cot_stereo_ros.training.trainer import CropDataset
+    from cot_stereo_ros.training.zoom import ZoomError, check_zoom, draw_zoom
+
+    rng = np.random.default_rng(0)
+    draws = [draw_zoom(rng, (0.5, 1.5), 0.1, (H, W), (24, 48)) for _ in range(200)]
+    assert all(H * sy >= 24 - 1e-6 and W * sx >= 48 - 1e-6 for sx, sy in draws)
+    assert max(sx for sx, _ in draws) > 1.3 and min(sy for _, sy in draws) < 0.8  # both ways, where they fit
+    assert all(1 / (1.1 ** 2 * 1.01) <= sx / sy <= 1.1 ** 2 * 1.01 for sx, sy in draws)  # the stretch
+
+    left, right, d_left, _ = slanted_plane(batch=1)
+    base = [{"left": left[0], "right": right[0], "disp": d_left[0], "valid": torch.ones_like(d_left[0], dtype=torch.bool)}]
+    plain, zoomed = CropDataset(base, (24, 48)), CropDataset(base, (24, 48), (0.6, 1.6), 0.1)
+    a, b = zoomed[(0, 5)], zoomed[(0, 5)]
+    assert all(torch.equal(a[k], b[k]) for k in a) and a["left"].shape[-2:] == (24, 48)
+    assert not torch.allclose(plain[(0, 5)]["disp"], a["disp"])  # the zoom changed the disparities
+    for bad in ([0.0, 1.0], [1.2, 0.8], [1.0]):
+        with pytest.raises(ZoomError, match="data.zoom"):
+            check_zoom(bad, 0.0)
+    assert check_zoom(None, 0.0) is None

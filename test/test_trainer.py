@@ -268,3 +268,8 @@ def test_occluded_pixel_prior_is_a_frozen_copy_of_the_start(tmp_path):
     assert all(r.get("pr_A", 0.0) == 0.0 for r in off.history)
     with pytest.raises(trainer.TrainError, match="l3"):
         trainer.train(tiny_cfg("coteach.l3=-1"), ds, out_dir=tmp_path / "bad")
+
+
+def test_a_bad_zoom_setting_is_one_train_error(tmp_path):
+    with pytest.raises(trainer.TrainError, match="data.zoom"):
+        trainer.train(tiny_cfg("data.zoom=[1.5, 0.5]", "schedule.steps=1"), LayeredPairs(4, seed=0), None, out_dir=tmp_path)

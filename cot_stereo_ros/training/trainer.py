@@ -46,6 +46,7 @@ from . import augment as aug
 from .coteach import CoTeachConfig, coteach_step
 from .camera import CameraConfig, apply_camera
 from .schedule import learning_rate, occlusion_threshold
+from .zoom import ZoomError, check_zoom, draw_zoom, zoom_sample
 
 STATE_FORMAT = "cot_stereo_ros.train_state"
 STATE_VERSION = 1
@@ -73,29 +74,35 @@ class TrainResult:
 
 
 class CropDataset(Dataset):
-    """A shared random crop (same window in both views, targets and masks) of a stereo dataset.
+    """A shared random zoom (``training.zoom``, optional) and crop (same window in both views,
+    targets and masks) of a stereo dataset.
 
-    Indexed by ``(index, seed)`` so the crop is reproducible from the sampler alone.
+    Indexed by ``(index, seed)`` so the zoom and the crop are reproducible from the sampler alone.
     """
 
     KEYS = ("left", "right", "disp", "valid", "occ", "proxy", "proxy_valid")
 
-    def __init__(self, base: Dataset, crop: tuple[int, int] | None) -> None:
-        self.base, self.crop = base, crop
+    def __init__(self, base: Dataset, crop: tuple[int, int] | None, zoom: tuple[float, float] | None = None,
+                 zoom_stretch: float = 0.0) -> None:
+        self.base, self.crop, self.zoom, self.zoom_stretch = base, crop, zoom, zoom_stretch
 
     def __len__(self) -> int:
         return len(self.base)
 
     def __getitem__(self, key: tuple[int, int]) -> dict[str, torch.Tensor]:
         index, seed = key
-        sample = self.base[index]
+        sample = {k: v for k, v in self.base[index].items() if k in self.KEYS}
+        rng = np.random.default_rng(seed)
+        if self.zoom is not None:
+            h, w = sample["left"].shape[-2:]
+            sx, sy = draw_zoom(rng, self.zoom, self.zoom_stretch, (h, w), self.crop)
+            sample = zoom_sample(sample, sx, sy, min_size=self.crop or (1, 1))
         if self.crop is None:
-            return {k: sample[k] for k in self.KEYS if k in sample}
+            return sample
         h, w = sample["left"].shape[-2:]
         ch, cw = min(self.crop[0], h), min(self.crop[1], w)
-        rng = np.random.default_rng(seed)
         y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
-        return {k: sample[k][..., y0 : y0 + ch, x0 : x0 + cw] for k in self.KEYS if k in sample}
+        return {k: v[..., y0 : y0 + ch, x0 : x0 + cw] for k, v in sample.items()}
 
 
 def collate(samples: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -219,6 +226,10 @@ def _check_config(cfg: Mapping[str, Any]) -> None:
     crop = cfg["data"]["crop"]
     if crop is not None and not (isinstance(crop, (list, tuple)) and len(crop) == 2 and all(int(c) > 0 for c in crop)):
         raise TrainError(f"data.crop must be [H, W] (positive) or null, got {crop!r}")
+    try:
+        check_zoom(cfg["data"].get("zoom"), float(cfg["data"].get("zoom_stretch", 0.0)))
+    except ZoomError as e:
+        raise TrainError(str(e)) from None
     if int(cfg["data"]["batch_size"]) < 1:
         raise TrainError(f"data.batch_size must be >= 1, got {cfg['data']['batch_size']}")
     if cfg["schedule"]["threshold_unit"] not in ("epoch", "step"):
@@ -472,8 +483,9 @@ class _Run:
         d = self.cfg["data"]
         crop = tuple(int(c) for c in d["crop"]) if d["crop"] is not None else None
         workers = int(d["workers"])
+        zoom = check_zoom(d.get("zoom"), float(d.get("zoom_stretch", 0.0)))
         return DataLoader(
-            CropDataset(self.train_set, crop),
+            CropDataset(self.train_set, crop, zoom, float(d.get("zoom_stretch", 0.0))),
             batch_sampler=EpochBatchSampler(self.n, self.batch, self.spe, self.budget_steps, self.step_no, self.seed,
                                             self.rank, self.world),
             num_workers=workers, collate_fn=collate, pin_memory=self.device.type == "cuda",
