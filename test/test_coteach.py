@@ -198,3 +198,20 @@ def test_supervised_stage_weights_supervise_every_stage():
         cfg = coteach.CoTeachConfig(mode="supervised", stage_weights=weights)
         logs = coteach.coteach_step([net], [opt], batch, 0.3, cfg, AugmentConfig(), gen)
         assert logs["loss"] == pytest.approx(want, rel=1e-5)
+
+
+def test_supervised_truth_beyond_the_network_range_is_left_out():
+    """Truth at or past max_disp (a zoomed-in sample) adds nothing to the loss: the loss of a batch
+    with such pixels equals the loss over the others alone."""
+    from cot_stereo_ros.training import losses
+
+    batch = batch_of(LayeredPairs(2), [0, 1])
+    net = small_nets(1)[0]
+    far = torch.zeros_like(batch["valid"])
+    far[..., :, :5] = True
+    batch["disp"] = torch.where(far, torch.full_like(batch["disp"], float(net.max_disp) + 3.0), batch["disp"])
+    with torch.no_grad():
+        want = float(losses.supervised_loss(net(batch["left"], batch["right"]), batch["disp"], batch["valid"] & ~far))
+    logs = coteach.coteach_step([net], [torch.optim.SGD(net.parameters(), lr=0.0)], batch, 1.0,
+                                coteach.CoTeachConfig(mode="supervised"), AugmentConfig(), torch.Generator())
+    assert logs["loss"] == pytest.approx(want, rel=1e-5)

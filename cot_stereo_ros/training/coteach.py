@@ -203,10 +203,16 @@ def coteach_step(
 
 
 def supervised_step(net, optimizer, batch: Mapping[str, torch.Tensor], cfg: CoTeachConfig) -> dict[str, float]:
-    """Smooth-L1 on ground truth ``disp`` (where ``valid``), for pretraining on synthetic data."""
+    """Smooth-L1 on ground truth ``disp`` (where ``valid``), for pretraining on synthetic data.
+
+    Truth at or beyond the network's ``max_disp`` is left out: the network cannot output it, and a
+    zoomed-in sample (``data.zoom``) can carry it.
+    """
     if "disp" not in batch:
         raise CoTeachError("supervised mode needs ground-truth 'disp' in every sample")
-    gt, valid = batch["disp"], batch.get("valid")
+    gt = batch["disp"]
+    valid = batch["valid"] if "valid" in batch else torch.isfinite(gt)
+    valid = valid & (torch.nan_to_num(gt, nan=-1.0) < _unwrap(net).max_disp)
     if cfg.stage_weights:  # deep supervision: every stage's full-resolution estimate (PSMNet-style)
         preds = net(batch["left"], batch["right"], all_stages=True)  # paired from the final stage back
         loss = sum(w * losses.supervised_loss(p, gt, valid) for w, p in zip(reversed(cfg.stage_weights), reversed(preds)))
