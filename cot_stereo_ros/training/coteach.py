@@ -211,8 +211,7 @@ def supervised_step(net, optimizer, batch: Mapping[str, torch.Tensor], cfg: CoTe
     if "disp" not in batch:
         raise CoTeachError("supervised mode needs ground-truth 'disp' in every sample")
     gt = batch["disp"]
-    valid = batch["valid"] if "valid" in batch else torch.isfinite(gt)
-    valid = valid & (torch.nan_to_num(gt, nan=-1.0) < _unwrap(net).max_disp)
+    valid = batch.get("valid", True) & (gt < _unwrap(net).max_disp)  # NaN compares False: left out too
     if cfg.stage_weights:  # deep supervision: every stage's full-resolution estimate (PSMNet-style)
         preds = net(batch["left"], batch["right"], all_stages=True)  # paired from the final stage back
         loss = sum(w * losses.supervised_loss(p, gt, valid) for w, p in zip(reversed(cfg.stage_weights), reversed(preds)))

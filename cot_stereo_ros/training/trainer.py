@@ -483,9 +483,9 @@ class _Run:
         d = self.cfg["data"]
         crop = tuple(int(c) for c in d["crop"]) if d["crop"] is not None else None
         workers = int(d["workers"])
-        zoom = check_zoom(d.get("zoom"), float(d.get("zoom_stretch", 0.0)))
+        stretch = float(d.get("zoom_stretch", 0.0))
         return DataLoader(
-            CropDataset(self.train_set, crop, zoom, float(d.get("zoom_stretch", 0.0))),
+            CropDataset(self.train_set, crop, check_zoom(d.get("zoom"), stretch), stretch),
             batch_sampler=EpochBatchSampler(self.n, self.batch, self.spe, self.budget_steps, self.step_no, self.seed,
                                             self.rank, self.world),
             num_workers=workers, collate_fn=collate, pin_memory=self.device.type == "cuda",
