@@ -354,3 +354,51 @@ def test_soft_argmin_stays_float32_under_autocast():
     # (which would snap values in 16-24 to steps of 0.125)
     assert (d - ref).abs().max() < 0.1
     assert not torch.equal(d, d.bfloat16().float())
+
+
+# -- weight averaging (models.soup) ------------------------------------------------------------
+
+def _perturbed(base: StereoModel, seed: int) -> StereoModel:
+    g = torch.Generator().manual_seed(seed)
+    model = build_model("fast", **SMALL["fast"])
+    model.load_state_dict({k: v + 0.01 * torch.randn(v.shape, generator=g) if v.is_floating_point() else v
+                           for k, v in base.state_dict().items()})
+    return model
+
+
+def test_soup_is_the_weighted_mean_and_a_loadable_checkpoint(tmp_path):
+    from cot_stereo_ros.models.soup import main, soup_checkpoint
+    base = small("fast")
+    a, b = _perturbed(base, 1), _perturbed(base, 2)
+    pa, pb = save_checkpoint(tmp_path / "a.pt", a), save_checkpoint(tmp_path / "b.pt", b)
+    out = soup_checkpoint([pa, pb], tmp_path / "ab.pt", weights=[1, 3])
+    model, meta = load_checkpoint(out)
+    sa, sb = a.state_dict(), b.state_dict()
+    for k, v in model.state_dict().items():
+        want = 0.25 * sa[k] + 0.75 * sb[k] if v.is_floating_point() else sa[k]
+        assert torch.allclose(v, want, atol=1e-7), k
+    assert [s["weight"] for s in meta["provenance"]["soup"]] == [1.0, 3.0]
+    assert main([str(tmp_path / "same.pt"), str(pa), str(pa), "--note", "two copies"]) == 0
+    same, meta = load_checkpoint(tmp_path / "same.pt")
+    left, right = pair()
+    with torch.no_grad():
+        assert torch.allclose(same(left, right), a.eval()(left, right), atol=1e-5)
+    assert meta["provenance"]["note"] == "two copies"
+
+
+def test_soup_refuses_other_architectures_and_bad_weights(tmp_path, capsys):
+    from cot_stereo_ros.models.soup import main, soup_checkpoint
+    pa = save_checkpoint(tmp_path / "a.pt", small("fast"))
+    pw = save_checkpoint(tmp_path / "wide.pt", small("fast", channels=[16, 24]))
+    pl = save_checkpoint(tmp_path / "l.pt", small("leastereo"))
+    with pytest.raises(CheckpointError, match="wide.pt: weight .* has shape"):
+        soup_checkpoint([pa, pw], tmp_path / "x.pt")
+    with pytest.raises(CheckpointError, match="cannot average backbones"):
+        soup_checkpoint([pa, pl], tmp_path / "x.pt")
+    with pytest.raises(CheckpointError, match="1 weight.* for 2 checkpoint"):
+        soup_checkpoint([pa, pa], tmp_path / "x.pt", weights=[1])
+    with pytest.raises(CheckpointError, match="positive sum"):
+        soup_checkpoint([pa, pa], tmp_path / "x.pt", weights=[0, 0])
+    assert main([str(tmp_path / "x.pt"), str(pa), str(tmp_path / "missing.pt")]) == 2
+    assert "missing.pt: no such checkpoint file" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()

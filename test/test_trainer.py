@@ -273,3 +273,14 @@ def test_occluded_pixel_prior_is_a_frozen_copy_of_the_start(tmp_path):
 def test_a_bad_zoom_setting_is_one_train_error(tmp_path):
     with pytest.raises(trainer.TrainError, match="data.zoom"):
         trainer.train(tiny_cfg("data.zoom=[1.5, 0.5]", "schedule.steps=1"), LayeredPairs(4, seed=0), None, out_dir=tmp_path)
+
+
+def test_the_zoom_is_in_the_provenance_of_a_run_that_used_it(tmp_path):
+    from cot_stereo_ros.models import load_checkpoint
+    trainer.train(tiny_cfg("coteach.mode=supervised", "data.zoom=[0.9, 1.1]", "data.crop=[24, 48]", "schedule.steps=1"),
+                  LayeredPairs(4, seed=0), None, out_dir=tmp_path / "zoom")
+    recipe = load_checkpoint(tmp_path / "zoom" / "network_a.pt")[1]["provenance"]["recipe"]
+    assert recipe["zoom"] == [0.9, 1.1] and recipe["zoom_stretch"] == 0.0
+    trainer.train(tiny_cfg("coteach.mode=supervised", "schedule.steps=1"), LayeredPairs(4, seed=0), None,
+                  out_dir=tmp_path / "plain")
+    assert "zoom" not in load_checkpoint(tmp_path / "plain" / "network_a.pt")[1]["provenance"]["recipe"]

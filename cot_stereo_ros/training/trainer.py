@@ -661,6 +661,8 @@ def _save_network_a(path: Path, model: torch.nn.Module, cfg: Mapping[str, Any], 
     recipe = {"mode": cfg["coteach"]["mode"], "coteach": dict(cfg["coteach"]), "schedule": dict(cfg["schedule"]),
               "optim": dict(cfg["optim"]), "batch_size": cfg["data"]["batch_size"], "crop": cfg["data"]["crop"],
               "seed": cfg.get("seed", 0)}
+    if cfg["data"].get("zoom") is not None:
+        recipe["zoom"], recipe["zoom_stretch"] = cfg["data"]["zoom"], cfg["data"].get("zoom_stretch", 0.0)
     for section in ("camera", "proxy"):  # the data-side settings, where a run used them
         if (section == "camera" and (cfg.get("camera") or {}).get("enabled")) or \
                 (section == "proxy" and (cfg["coteach"].get("proxy") or cfg.get("dataset", {}).get("proxy_sources"))):
