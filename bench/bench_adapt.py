@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             if report is None:  # recorded as failed, the other cases still run
                 continue
             ckpts = {"start": None if args.init == "shipped" else args.init,
-                     "adapted": str(out / "train" / "network_a.pt")}
+                     "adapted": report["check"]["adapted_weights"]}  # the judged network, even where the start was kept
             res = bench_real.run_folders(score, ["node", "network", "sgbm"], ckpts,
                                          log=lambda s: print(s, file=sys.stderr))
             (out / "real.json").write_text(json.dumps(json_safe(res), indent=1))

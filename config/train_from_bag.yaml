@@ -23,6 +23,10 @@ scale: 1.0              # resize the rectified pairs before caching (e.g. 0.5 fo
 cache: null             # pair cache folder; null: $COT_STEREO_CACHE or ~/.cache/cot_stereo_ros/pairs
 init: default           # default (shipped weights) | scratch | a checkpoint path
 val_fraction: 0.1       # the end of the drive held out for the before/after report
+blend: 0.5              # the output network: (1 - blend) x the starting weights + blend x the trained ones (WiSE-FT,
+                        # a weight-space interpolation); 1.0: the trained weights as they are. On the real protocol 0.5
+                        # beat 1.0 on the drive's camera (other scenes) and lost far less on other cameras; 1.0 is
+                        # better on the very images trained on (docs/BENCHMARKS.md, "Adaptation on real images")
 safety:                 # never ship a worse network silently (--keep-worse overrides)
   tolerance: 0.0        # the adapted weights are kept only if the held-out photometric error rises by at most this
                         # fraction (0.0: it must not rise); otherwise OUT/adapted.pt holds the starting weights

@@ -100,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--val-fraction", type=float, default=None,
                    help=f"fraction of the drive (its end) held out for the report (default: {D['val_fraction']}; "
                         "config val_fraction)")
+    g.add_argument("--blend", type=float, default=None,
+                   help=f"the trained weights' share of the output network, the rest the starting weights' (default: "
+                        f"{D['blend']}; 1 = the trained weights as they are; config blend)")
     g = p.add_argument_group("configuration")
     g.add_argument("--config", default=None, help="a YAML file overriding config/train_from_bag.yaml")
     g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -131,6 +134,7 @@ def load_settings(args: argparse.Namespace) -> dict[str, Any]:
         ("select", "start_s"): args.start, ("select", "end_s"): args.end, ("select", "rate_hz"): args.rate,
         ("select", "min_change"): args.min_change, ("select", "max_pairs"): args.max_pairs,
         ("scale",): args.scale, ("cache",): args.cache, ("init",): args.init, ("val_fraction",): args.val_fraction,
+        ("blend",): args.blend,
         ("steps",): args.steps, ("time_budget_s",): args.time_budget,
         ("train", "data", "batch_size"): args.batch_size, ("train", "data", "crop"): list(args.crop) if args.crop else None,
         ("train", "device"): args.device,

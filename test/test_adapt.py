@@ -178,7 +178,8 @@ def test_a_worse_adaptation_keeps_the_starting_weights(pair_folder, tmp_path, ca
     after = report["after"]["photometric_l1_in_view"]  # None: the destroyed network left no pixel to score
     assert after is None or after > report["before"]["photometric_l1_in_view"]
     assert report["check"] == {"verdict": "worse", "tolerance": 0.0, "proxy_tolerance": 0.5, "kept_starting_weights": True,
-                               "adapted_weights": str(out / "train" / "network_a.pt")}
+                               "adapted_weights": str(out / "train" / "blended.pt")}
+    assert report["blend"] == 0.5 and report["trained_weights"] == str(out / "train" / "network_a.pt")
     assert (out / "adapted.pt").read_bytes() == Path(default_checkpoint_path()).read_bytes()
     assert "WARNING: the adapted network is worse" in text and "STARTING weights" in text
     assert "worse on the held-out pairs" in (out / "report.md").read_text()
@@ -301,3 +302,32 @@ def test_the_report_shows_the_check_against_the_confident_matches():
     assert "worse on the held-out pairs" in text
     report["after"] = score(8.9, 0.07, None)  # a network with no pixel scored against them: no row
     assert "confident matches" not in report_markdown(report)
+
+
+def test_the_output_blend_is_the_weight_average_of_start_and_trained(tmp_path):
+    import torch
+
+    from cot_stereo_ros.adaptation.offline import AdaptError, blended, output_blend
+    from cot_stereo_ros.models import build_model, load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    start = save_checkpoint(tmp_path / "start.pt", build_model("fast", max_disp=32))
+    trained = save_checkpoint(tmp_path / "trained.pt", build_model("fast", max_disp=32))
+    assert blended(start, trained, 1.0, tmp_path / "b.pt") == trained and not (tmp_path / "b.pt").exists()
+    out = blended(start, trained, 0.25, tmp_path / "b.pt")
+    s, t = (load_checkpoint(p)[0].state_dict() for p in (start, trained))
+    for k, v in load_checkpoint(out)[0].state_dict().items():
+        if v.is_floating_point():
+            assert torch.allclose(v, 0.75 * s[k] + 0.25 * t[k], atol=1e-6), k
+    assert output_blend({"blend": 0.5}, start) == 0.5 and output_blend({}, start) == 1.0
+    assert output_blend({"blend": 0.5}, None) == 1.0  # from scratch: nothing to blend with
+    for bad in (1.5, -0.1, "half", float("nan")):
+        with pytest.raises(AdaptError, match="blend must be a number in"):
+            output_blend({"blend": bad}, start)
+
+
+def test_a_bad_blend_is_one_line_and_writes_nothing(pair_folder, tmp_path, capsys):
+    rc = train_from_bag.cli([str(pair_folder), "--out", str(tmp_path / "o"), "--blend", "2", *FAST])
+    lines = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("error:")]
+    assert rc == 2 and len(lines) == 1 and "blend must be a number in [0, 1]" in lines[0]
+    assert not (tmp_path / "o" / "adapted.pt").exists()

@@ -14,8 +14,13 @@ and which weights were written as the output. The report (figures, markdown, JSO
 3. **train**: proxy labels computed once (when ``coteach.proxy`` > 0), the step count fitted to
    the time budget by a 3-step calibration, then ``training.trainer.train`` (resumed when the
    output folder holds an unfinished run);
-4. **check after**, and the safety rule: adapted weights that are worse on the held-out pairs
-   are not written as the output (the starting weights are, and the log says so) unless forced.
+4. **blend**: the output network is ``(1 - blend)`` x the starting weights + ``blend`` x the
+   trained ones (a weight-space interpolation, WiSE-FT: Wortsman et al., CVPR 2022); at 0.5 it
+   scored better on other scenes of the drive's camera than the trained weights themselves and lost
+   less on other cameras (docs/BENCHMARKS.md, "Adaptation on real images"); 1.0 writes the trained
+   weights as they are; from scratch there is nothing to blend with;
+5. **check after**, and the safety rule: an output network that is worse on the held-out pairs
+   is not written (the starting weights are, and the log says so) unless forced.
 """
 from __future__ import annotations
 
@@ -56,6 +61,8 @@ class Adaptation:
     tolerance: float
     proxy_tolerance: float | None  # points of D1 against the held-out proxy labels (None: not judged)
     kept_start: bool  # the output holds the starting weights (adapted ones worse)
+    blend: float  # the trained weights' share of the adapted network (1.0: no blend)
+    candidate: Path  # the adapted network the check judged: the blend, or the trained network itself
     checkpoint: Path  # the output: OUT/adapted.pt
     resumed: bool
     times: dict[str, float]  # extract, train, total (s)
@@ -277,6 +284,34 @@ def interrupted_run(train_dir: Path, resume: bool, restart: bool) -> int | None:
     return total
 
 
+def output_blend(cfg: dict[str, Any], init: Path | None) -> float:
+    """The trained weights' share of the output (config ``blend``, in [0, 1]); 1.0 from scratch,
+    where the starting weights are random."""
+    value = cfg.get("blend", 1.0)
+    try:
+        blend = float(1.0 if value is None else value)
+    except (TypeError, ValueError):
+        blend = math.nan
+    if not 0.0 <= blend <= 1.0:
+        raise AdaptError(f"blend must be a number in [0, 1] (the trained weights' share of the output), got {value!r}")
+    if init is None and blend < 1.0:
+        log.info("blend: training from scratch, so the trained weights are the output (nothing to blend with)")
+        return 1.0
+    return blend
+
+
+def blended(start: Path, trained: Path, blend: float, path: Path) -> Path:
+    """``trained`` itself at ``blend`` 1, else the weight average ``(1 - blend) x start + blend x
+    trained`` written to ``path`` (:mod:`cot_stereo_ros.models.soup`)."""
+    from cot_stereo_ros.models.soup import soup_checkpoint
+
+    if blend >= 1.0:
+        return trained
+    log.info(f"blend: the output is {1 - blend:g} x the starting weights + {blend:g} x the trained ones")
+    return soup_checkpoint([start, trained], path, weights=[1.0 - blend, blend],
+                           provenance={"note": f"train_from_bag output: blend {blend:g} of {trained} with {start}"})
+
+
 def write_output(adapted: Path, start: Path, trained: Path, verdict: str, keep_worse: bool) -> bool:
     """The safety rule: ``adapted`` gets the trained weights, or the starting ones when the check
     found the trained ones worse (unless ``keep_worse``); True when the starting weights were kept."""
@@ -302,6 +337,7 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
     paths, folders = input_paths(inputs, cfg)
     tcfg = trainer_config(cfg)
     init = resolve_init(cfg["init"])
+    blend = output_blend(cfg, init)
     out = Path(out) if out else Path("runs") / "train_from_bag" / paths[0].stem
     log.info(f"train_from_bag: {', '.join(map(str, paths))} -> {out}")
     log.info(f"init: {init if init else 'scratch (random weights)'}")
@@ -348,14 +384,15 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
             raise AdaptError(f"cannot resume the run in {out / 'train'}: {exc} (--restart to start over)") from None
         raise
     t_train = time.monotonic() - t1
-    after = evaluate(result.checkpoint, pairs, eval_idx, int(rep["figure_pairs"]), device, labels) if eval_idx else None
+    candidate = blended(start, result.checkpoint, blend, out / "train" / "blended.pt")
+    after = evaluate(candidate, pairs, eval_idx, int(rep["figure_pairs"]), device, labels) if eval_idx else None
 
     verdict = check_verdict(before, after, tolerance, proxy_tolerance=proxy_tolerance)
     adapted = out / "adapted.pt"
-    kept_start = write_output(adapted, start, result.checkpoint, verdict, keep_worse)
+    kept_start = write_output(adapted, start, candidate, verdict, keep_worse)
     if verdict == "worse":
         kept = (f"{adapted} holds the adapted weights anyway (--keep-worse)" if keep_worse else
-                f"{adapted} holds the STARTING weights; the adapted ones stay in {result.checkpoint} "
+                f"{adapted} holds the STARTING weights; the adapted ones stay in {candidate} "
                 "(--keep-worse to write them)")
         figures = f"photometric error {before.l1_in_view:.3f} -> {after.l1_in_view:.3f} (tolerance {100 * tolerance:g} %)"
         if before.proxy_d1 is not None and after.proxy_d1 is not None:
@@ -366,4 +403,5 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
         log.info("note: no held-out pairs, so the adapted network was not checked against the starting weights")
     times = {"extract": t_extract, "train": t_train, "total": time.monotonic() - t_start}
     return Adaptation(paths, out, pairs, reused, list(train_idx), list(val_idx), list(eval_idx), init, before,
-                      after, result, verdict, tolerance, proxy_tolerance, kept_start, adapted, bool(resumed), times)
+                      after, result, verdict, tolerance, proxy_tolerance, kept_start, blend, candidate, adapted,
+                      bool(resumed), times)

@@ -71,7 +71,8 @@ def report_dict(a: Adaptation) -> dict[str, Any]:
         "checkpoint": str(a.checkpoint),
         "check": {"verdict": a.verdict, "tolerance": a.tolerance, "proxy_tolerance": a.proxy_tolerance,
                   "kept_starting_weights": a.kept_start,
-                  "adapted_weights": str(r.checkpoint)},
+                  "adapted_weights": str(a.candidate)},
+        "blend": a.blend, "trained_weights": str(r.checkpoint),
         "loss": [{"step": h["step"], "loss": h["loss"]} for h in r.history if "loss" in h],
     }
 
@@ -94,6 +95,9 @@ def report_markdown(r: dict[str, Any]) -> str:
     lines.append(f"- time: extraction {ts['extract']} s{' (cache reused)' if r['cache_reused'] else ''}, "
                  f"training {ts['train']} s, total {ts['total']} s")
     lines.append(f"- adapted checkpoint: {r['checkpoint']}")
+    if r.get("blend") is not None and r["blend"] < 1.0:
+        lines.append(f"- blend: the adapted network is {1 - r['blend']:g} x the starting weights + {r['blend']:g} x "
+                     f"the trained ones ({r.get('trained_weights')})")
     c = r.get("check") or {}
     if c.get("verdict") == "worse":
         lines.append("- **check: the adapted network is worse on the held-out pairs**; "
