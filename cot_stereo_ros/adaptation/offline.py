@@ -312,14 +312,15 @@ def blended(start: Path, trained: Path, blend: float, path: Path) -> Path:
                            provenance={"note": f"train_from_bag output: blend {blend:g} of {trained} with {start}"})
 
 
-def write_output(adapted: Path, start: Path, trained: Path, verdict: str, keep_worse: bool) -> bool:
-    """The safety rule: ``adapted`` gets the trained weights, or the starting ones when the check
-    found the trained ones worse (unless ``keep_worse``); True when the starting weights were kept."""
+def write_output(adapted: Path, start: Path, candidate: Path, verdict: str, keep_worse: bool) -> bool:
+    """The safety rule: ``adapted`` gets the judged network (the blend, or the trained weights),
+    or the starting ones when the check found it worse (unless ``keep_worse``); True when the
+    starting weights were kept."""
     from cot_stereo_ros.fileio import atomic_write
 
     keep_start = verdict == "worse" and not keep_worse
     with atomic_write(adapted) as f:
-        f.write(Path(start if keep_start else trained).read_bytes())
+        f.write(Path(start if keep_start else candidate).read_bytes())
     return keep_start
 
 

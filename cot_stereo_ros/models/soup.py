@@ -21,6 +21,10 @@ import torch
 from .checkpoint import CheckpointError, model_from_checkpoint_dict, read_checkpoint, save_checkpoint
 
 
+def _weights(weights: Sequence[float] | None, n: int) -> list[float]:
+    return [1.0] * n if weights is None else [float(x) for x in weights]
+
+
 def averaged_state(states: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float] | None = None,
                    names: Sequence[str] | None = None) -> dict[str, torch.Tensor]:
     """The weighted mean of ``states`` (state_dicts of one architecture); ``weights`` default to
@@ -29,7 +33,7 @@ def averaged_state(states: Sequence[Mapping[str, torch.Tensor]], weights: Sequen
     if not states:
         raise CheckpointError("a soup needs at least one checkpoint")
     names = list(names) if names is not None else [f"checkpoint {i + 1}" for i in range(len(states))]
-    w = [1.0] * len(states) if weights is None else [float(x) for x in weights]
+    w = _weights(weights, len(states))
     if len(w) != len(states):
         raise CheckpointError(f"{len(w)} weight(s) for {len(states)} checkpoint(s)")
     if any(not x >= 0 for x in w) or sum(w) <= 0:
@@ -63,8 +67,8 @@ def soup_checkpoint(paths: Sequence[str | Path], out: str | Path, weights: Seque
         raise CheckpointError(f"cannot average backbones {sorted(backbones)}: {', '.join(map(str, paths))}")
     state = averaged_state([d["state_dict"] for d in data], weights, [str(p) for p in paths])
     model = model_from_checkpoint_dict({**data[0], "state_dict": state}, paths[0])
-    w = [1.0] * len(paths) if weights is None else [float(x) for x in weights]
-    prov = {"soup": [{"checkpoint": str(p), "weight": x} for p, x in zip(paths, w)], **(provenance or {})}
+    prov = {"soup": [{"checkpoint": str(p), "weight": x} for p, x in zip(paths, _weights(weights, len(paths)))],
+            **(provenance or {})}
     return save_checkpoint(out, model, prov)
 
 
