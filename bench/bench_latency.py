@@ -84,11 +84,13 @@ def worker(cfg: dict, pair_path: str, runs: int, threads: int, block: int = 1) -
             model = None
         fusion = dict(cfg.get("fusion") or {})
         select = fusion.pop("sgbm_select", None)  # as in the node's fuse_sgbm_config
+        planes = fusion.pop("planes", None)
         engine = StereoEngine(model, backend=cfg["backend"], threads=threads, scale=cfg.get("scale", 1.0),
                               precision=cfg.get("precision", "auto"),
                               occlusion="range" if cfg.get("occlusion") else "none",
                               fill_inconsistent=bool(cfg.get("fill")), fuse_sgbm=bool(cfg.get("fuse")),
-                              fuse_bm=bool(cfg.get("fuse_bm")), fusion=fusion or None, sgbm_select=select)
+                              fuse_bm=bool(cfg.get("fuse_bm")), fusion=fusion or None, sgbm_select=select,
+                              planes=planes)
         fn = lambda l, r: engine.infer(l, r).disparity  # noqa: E731
         label = engine.describe()
     base_rss = _rss_mb()

@@ -28,3 +28,21 @@ sgbm_select:
   window: 13              # box over which the per-pixel Hamming distance is averaged (odd)
   ratio: 0.7              # SGBM's cost must be below this fraction of the network's
   min_gap: 3.0            # only where the two disagree by more than this many px (D1's threshold)
+# The fusion's last step (cot_stereo_ros.planes): the left image cut into segments of uniform colour
+# (Felzenszwalb-Huttenlocher, scikit-image); in each, a plane fitted to the confident matches (robust least
+# squares); where most matches lie on it, it replaces the disparity of the segment's other pixels (the
+# network's, the fill's) that differ from it by more than min_gap. Chosen on the synthetic scenes
+# (bench/bench_planes.py; docs/EXPERIMENTS.md, "planes of image segments"); the real set reports it.
+planes:
+  enabled: true
+  resolution: 1.0         # segment the left image resized by this (0.5: faster, coarser)
+  scale: 100              # Felzenszwalb's scale: larger, bigger segments
+  sigma: 0.8              # smoothing before segmenting, px
+  min_size: 25            # smallest segment, px
+  min_matches: 60         # a segment needs this many confident matches ...
+  min_share: 0.05         # ... covering this share of its pixels
+  inlier_px: 1.0          # a match this close to the plane is an inlier ...
+  min_inliers: 0.6        # ... and the plane holds where this share of the matches are
+  min_gap: 1.0            # replace only where the disparity differs from the plane by more, px
+  cauchy_px: 2.0          # scale of the robust fit's Cauchy weights, px
+  iterations: 6           # reweighted least-squares rounds

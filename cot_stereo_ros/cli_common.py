@@ -28,23 +28,24 @@ def add_fusion_flags(p: argparse.ArgumentParser, sgbm_default: str) -> None:
                         "SGBM is not confident; disparity_node's balanced profile; default off, or the profile's)")
     p.add_argument("--fuse-sgbm-config", metavar="YAML",
                    help="other settings for the SGBM fusion, as disparity_node's fuse_sgbm_config: overrides of "
-                        "config/train.yaml's proxy section, and optionally sgbm_select: over config/fusion.yaml's "
+                        "config/train.yaml's proxy section, and optionally sgbm_select: and planes: over config/fusion.yaml's "
                         "(e.g. {sgbm_select: {enabled: false}}: one SGBM run fewer)")
 
 
 def fusion_options(path: str | None) -> dict[str, Any]:
-    """The engine's ``fusion`` / ``sgbm_select`` keyword arguments from ``--fuse-sgbm-config`` (empty if not given)."""
+    """The engine's ``fusion`` / ``sgbm_select`` / ``planes`` keyword arguments from ``--fuse-sgbm-config``
+    (empty if not given)."""
     if not path:
         return {}
     from cot_stereo_ros.confident import fusion_file
 
     try:
-        tests, select = fusion_file(path)
+        options = fusion_file(path)
     except (ValueError, OSError) as exc:
         text = one_line(exc)
         raise FusionConfigError(f"--fuse-sgbm-config {text}" if str(path) in text
                                 else f"--fuse-sgbm-config {path}: {text}") from None
-    return {"fusion": tests, "sgbm_select": select}
+    return options
 
 
 class FusionConfigError(ValueError):

@@ -31,7 +31,7 @@ network's disparity where it explains the pair clearly better by the census cost
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -45,18 +45,9 @@ class ProxyError(ValueError):
 
 
 def _shipped_with(cls: type, file: str, section: str, cfg: Mapping[str, Any] | None, what: str) -> Any:
-    """``cls`` from the shipped ``config/<file>`` section with ``cfg`` on top (unknown keys are an error)."""
-    from cot_stereo_ros.config import config_path, load_yaml
+    from cot_stereo_ros.config import shipped_settings
 
-    shipped = dict(load_yaml(config_path(file))[section])
-    if cfg is not None and not isinstance(cfg, Mapping):
-        raise ProxyError(f"{what} settings must be a mapping of keys to values, got {type(cfg).__name__}")
-    cfg = dict(cfg or {})
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(cfg) - known)
-    if unknown:
-        raise ProxyError(f"unknown {what} key(s) {unknown} (known: {sorted(known)})")
-    return cls(**{**shipped, **cfg})
+    return shipped_settings(cls, file, section, cfg, what, ProxyError)
 
 
 @dataclass
@@ -138,18 +129,21 @@ class SelectConfig:
         return out
 
 
-def fusion_file(path: str | Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """A ``fuse_sgbm_config`` YAML file (the node's parameter, the CLIs' ``--fuse-sgbm-config``):
-    its overrides of the confidence tests (``ProxyConfig``) and of its ``sgbm_select`` mapping
-    (``SelectConfig``; None if absent), both checked now. Raises ValueError (unknown keys, bad
-    values, not a mapping) or OSError."""
+def fusion_file(path: str | Path) -> dict[str, Any]:
+    """A ``fuse_sgbm_config`` YAML file (the node's parameter, the CLIs' ``--fuse-sgbm-config``) as
+    the engine's keyword arguments: ``fusion`` (overrides of the confidence tests, ``ProxyConfig``),
+    ``sgbm_select`` (its optional ``sgbm_select`` mapping, ``SelectConfig``) and ``planes`` (its
+    optional ``planes`` mapping, :class:`cot_stereo_ros.planes.PlaneConfig`), each checked now (None
+    where absent). Raises ValueError (unknown keys, bad values, not a mapping) or OSError."""
     from cot_stereo_ros.config import load_yaml
+    from cot_stereo_ros.planes import PlaneConfig
 
     tests = dict(load_yaml(path))
-    select = tests.pop("sgbm_select", None)
+    select, planes = tests.pop("sgbm_select", None), tests.pop("planes", None)
     ProxyConfig.from_dict(tests)
     SelectConfig.from_dict(select)
-    return tests, select
+    PlaneConfig.from_dict(planes)
+    return {"fusion": tests, "sgbm_select": select, "planes": planes}
 
 
 def select_by_cost(network: np.ndarray, confident: np.ndarray, left: np.ndarray, right: np.ndarray,

@@ -108,3 +108,20 @@ def check_ranges(obj: Any, section: str, error: type[ValueError], probabilities:
     for key in non_negative:
         if getattr(obj, key) < 0:
             raise error(f"{section}.{key} must be >= 0, got {getattr(obj, key)}")
+
+
+def shipped_settings(cls: type, file: str, section: str, cfg: Mapping[str, Any] | None, what: str,
+                     error: type[ValueError] = ConfigError) -> Any:
+    """The settings dataclass ``cls`` from the shipped ``config/<file>`` section with ``cfg`` on top;
+    ``error`` names ``what`` for a non-mapping ``cfg`` or unknown keys."""
+    from dataclasses import fields
+
+    shipped = dict(load_yaml(config_path(file))[section])
+    if cfg is not None and not isinstance(cfg, Mapping):
+        raise error(f"{what} settings must be a mapping of keys to values, got {type(cfg).__name__}")
+    cfg = dict(cfg or {})
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise error(f"unknown {what} key(s) {unknown} (known: {sorted(known)})")
+    return cls(**{**shipped, **cfg})

@@ -214,6 +214,11 @@ class StereoEngine:
     inconsistent pixels once the confident matches are in place, so that they are fill sources too;
     "before" fills from the network's consistent pixels alone and fuses afterwards; None: the
     shipped ``fill_order`` of config/fusion.yaml.
+    ``planes`` (with ``fuse_sgbm``): overrides of config/fusion.yaml's ``planes`` section, the plane
+    completion that ends the SGBM fusion (:mod:`.planes`: in each image segment whose confident
+    matches lie on a plane, that plane replaces the disparity the matchers did not give; e.g.
+    ``{"enabled": False}``). It costs about as much as the rest of the fusion (the segmentation),
+    so StereoBM's cheap fusion (``fuse_bm`` alone) goes without it.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | StereoModel | None = None, backend: str = "torch",
@@ -222,7 +227,7 @@ class StereoEngine:
                  fill_inconsistent: bool = False, lr_blend: float = LR_BLEND, precision: str = "auto",
                  fuse_sgbm: bool = False, fusion: Mapping[str, Any] | None = None, fuse_bm: bool = False,
                  bm_fusion: Mapping[str, Any] | None = None, sgbm_select: Mapping[str, Any] | None = None,
-                 fill_order: str | None = None) -> None:
+                 fill_order: str | None = None, planes: Mapping[str, Any] | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
@@ -257,6 +262,11 @@ class StereoEngine:
             from .confident import BMConfig
 
             self.bm_fusion = BMConfig.from_dict(bm_fusion)
+        self.planes = None  # planes.PlaneConfig of fuse_sgbm
+        if fuse_sgbm or planes is not None:
+            from .planes import PlaneConfig
+
+            self.planes = PlaneConfig.from_dict(planes)  # PlaneError: a ValueError
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
         self.precision = _resolve_precision(precision, backend, self.device)  # "fp32" | "bf16" | "fp16"
@@ -319,6 +329,8 @@ class StereoEngine:
             fuse += ", SGBM's unfiltered match where its census cost is lower"
         if fuse and self.fill_inconsistent:
             fuse += f", the fill {self.fill_order} the fusion"
+        if self.fuse_sgbm and self.planes.enabled:
+            fuse += ", then the planes of image segments"
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")
@@ -430,20 +442,25 @@ class StereoEngine:
         first, then ``fuse_bm`` where SGBM is not confident), the pixels neither ``consistent`` nor
         matched filled from their row neighbours (``consistent`` None: ``disp`` is filled already),
         then SGBM's unfiltered match where its census cost is clearly lower than the network's
-        (filled) disparity's; and the share of pixels the matchers took."""
+        (filled) disparity's, then the plane completion (:mod:`.planes`, fitted to the confident
+        matches); and the share of pixels the matchers took."""
         from .confident import bm_confident, proxy_labels, select_by_cost
+        from .planes import complete_planes
 
-        out, taken = disp, np.zeros(disp.shape, bool)
+        out, confident = disp, np.zeros(disp.shape, bool)
         for on, match, cfg in ((self.fuse_bm, bm_confident, self.bm_fusion), (self.fuse_sgbm, proxy_labels, self.fusion)):
             if on:  # StereoBM first, so that SGBM's matches overwrite it where both are confident
-                matched, confident = match(left, right, cfg)
-                out, taken = np.where(confident, matched, out), taken | confident
+                matched, sure = match(left, right, cfg)
+                out, confident = np.where(sure, matched, out), confident | sure
         if consistent is not None:
-            out = kitti_fill(out, consistent | taken)
+            out = kitti_fill(out, consistent | confident)
+        taken = confident
         if self.fuse_sgbm and self.selection.enabled:  # SGBM's match is weighed against the network's own map
             network = disp if consistent is None else kitti_fill(disp, consistent)
-            match, chosen = select_by_cost(network, taken, left, right, self.fusion, self.selection)
-            out, taken = np.where(chosen, match, out), taken | chosen
+            match, chosen = select_by_cost(network, confident, left, right, self.fusion, self.selection)
+            out, taken = np.where(chosen, match, out), confident | chosen
+        if self.fuse_sgbm and self.planes.enabled:
+            out, _ = complete_planes(out, left, confident, taken, self.planes)
         return out.astype(np.float32, copy=False), float(taken.mean())
 
 

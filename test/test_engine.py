@@ -269,6 +269,9 @@ def test_calibrate_scale_picks_a_realtime_scale_and_keeps_it(fast_model):
     assert engine.infer(left, right).disparity.shape == (48, 96)
 
 
+NO_PLANES = {"enabled": False}  # the fusion's steps before the plane completion (test_planes.py has that one)
+
+
 def test_fuse_sgbm_puts_the_confident_sgbm_matches_in_place_of_the_network():
     from cot_stereo_ros.confident import ProxyConfig, proxy_labels
     from cot_stereo_ros.metrics import disparity_metrics
@@ -277,7 +280,7 @@ def test_fuse_sgbm_puts_the_confident_sgbm_matches_in_place_of_the_network():
     s = render_pair(3, {"render_scale": 0.3})
     plain = StereoEngine(_Const(), occlusion="none").infer(s.left, s.right).disparity
     fused_engine = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64},
-                                sgbm_select={"enabled": False})
+                                sgbm_select={"enabled": False}, planes=NO_PLANES)
     fused = fused_engine.infer(s.left, s.right).disparity
     sgbm, confident = proxy_labels(s.left, s.right, ProxyConfig.from_dict({"num_disp": 64}))
     assert 0.2 < confident.mean() < 1.0  # a real share of the pixels, not all of them
@@ -303,7 +306,7 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
 
     s = render_pair(3, {"render_scale": 0.5})
     plain = StereoEngine(_Const(), occlusion="none").infer(s.left, s.right).disparity
-    engine = StereoEngine(_Const(), occlusion="none", fuse_bm=True)
+    engine = StereoEngine(_Const(), occlusion="none", fuse_bm=True, planes=NO_PLANES)
     fused = engine.infer(s.left, s.right).disparity
     bm, confident = bm_confident(s.left, s.right, BMConfig.from_dict())
     assert 0.1 < confident.mean() < 1.0
@@ -321,7 +324,7 @@ def test_fuse_bm_puts_the_confident_stereobm_matches_in_place_of_the_network():
     with pytest.raises(ValueError, match="odd block_size"):
         StereoEngine(_Const(), fuse_bm=True, bm_fusion={"block_size": 8})
     both = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fuse_bm=True,  # SGBM first, StereoBM elsewhere
-                        sgbm_select={"enabled": False})
+                        sgbm_select={"enabled": False}, planes=NO_PLANES)
     union = both.infer(s.left, s.right).disparity
     sgbm, sure = proxy_labels(s.left, s.right)
     assert np.array_equal(union[sure], sgbm[sure])
@@ -344,8 +347,8 @@ def test_sgbm_select_takes_sgbm_where_its_census_cost_is_clearly_lower():
     s = render_pair(3, {"render_scale": 0.3})
     plain = StereoEngine(_Const(), occlusion="none").infer(s.left, s.right).disparity
     confident_only = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64},
-                                  sgbm_select={"enabled": False})
-    engine = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64})
+                                  sgbm_select={"enabled": False}, planes=NO_PLANES)
+    engine = StereoEngine(_Const(), occlusion="none", fuse_sgbm=True, fusion={"num_disp": 64}, planes=NO_PLANES)
     before, fused = confident_only.infer(s.left, s.right).disparity, engine.infer(s.left, s.right).disparity
     proxy, cfg = ProxyConfig.from_dict({"num_disp": 64}), SelectConfig.from_dict()
     _, confident = proxy_labels(s.left, s.right, proxy)
@@ -391,11 +394,12 @@ def test_fill_order_after_makes_the_confident_matches_fill_sources(monkeypatch):
     sure = np.zeros((h, w), bool)
     sure[:, 8:] = True  # SGBM: confident background right of the band
     monkeypatch.setattr(confident_module, "proxy_labels", lambda left, right, cfg=None: (matched, sure))
-    after = StereoEngine(_Const(), fuse_sgbm=True, sgbm_select={"enabled": False}, fill_order="after")
+    after = StereoEngine(_Const(), fuse_sgbm=True, sgbm_select={"enabled": False}, fill_order="after", planes=NO_PLANES)
     out, share = after._fused(network, left, right, consistent)
     assert np.all(out[:, :4] == 30) and np.all(out[:, 4:] == 5)  # the band takes the background beside it
     assert share == pytest.approx(sure.mean())
-    before = StereoEngine(_Const(), fuse_sgbm=True, sgbm_select={"enabled": False}, fill_order="before")
+    before = StereoEngine(_Const(), fuse_sgbm=True, sgbm_select={"enabled": False}, fill_order="before",
+                          planes=NO_PLANES)
     out, _ = before._fused(kitti_fill(network, consistent), left, right)
     assert np.all(out[:, :8] == 30) and np.all(out[:, 8:] == 5)  # filled from the network alone
     assert "the fill after the fusion" not in after.describe()  # no fill asked for

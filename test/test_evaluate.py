@@ -170,7 +170,8 @@ def test_fuse_sgbm_config_reaches_the_engine_and_bad_files_are_one_line_errors(f
     run = dict(checkpoint=ckpt, max_pairs=1, log=lambda s: None, fuse_sgbm=True)
     default = evaluate(folder, ["model"], **run)
     confident_only = evaluate(folder, ["model"], fuse_sgbm_config=off, **run)
-    assert confident_only["fuse_sgbm_config"] == {"fusion": {"uniqueness": 20}, "sgbm_select": {"enabled": False}}
+    assert confident_only["fuse_sgbm_config"] == {"fusion": {"uniqueness": 20}, "sgbm_select": {"enabled": False},
+                                                  "planes": None}
     assert default["fuse_sgbm_config"] is None
     assert default["methods"]["model"]["epe_all"] != confident_only["methods"]["model"]["epe_all"]
     bad = tmp_path / "bad.yaml"

@@ -102,7 +102,8 @@ PARAMS: dict[str, _Spec] = {
     "fuse_sgbm_config": _Spec("a YAML file of confidence tests for fuse_sgbm, over config/train.yaml's proxy "
                               "section (e.g. {lr_tolerance: 0.0}: one SGBM run, OpenCV's own check only), and "
                               "optionally sgbm_select: over config/fusion.yaml's census-cost choice (e.g. "
-                              "{sgbm_select: {enabled: false}}: one SGBM run fewer); empty = the shipped settings", True),
+                              "{sgbm_select: {enabled: false}}: one SGBM run fewer) and planes: over its plane completion (e.g. "
+                              "{planes: {enabled: false}}); empty = the shipped settings", True),
     "fuse_bm": _Spec("where OpenCV StereoBM's match passes its own checks (texture, uniqueness, left-right, "
                      "speckles; config/fusion.yaml), it replaces the network's disparity; one cheap run per frame "
                      "(profile balanced); with fuse_sgbm too, StereoBM's matches where SGBM is not confident", True),
@@ -425,12 +426,12 @@ class DisparityNode(Node):
 
         p = self._param
         s = self._profile.settings
-        fusion = select = None
+        options: dict = {}
         if p("fuse_sgbm_config"):
             from cot_stereo_ros.confident import fusion_file
 
             try:
-                fusion, select = fusion_file(p("fuse_sgbm_config"))
+                options = fusion_file(p("fuse_sgbm_config"))
             except (ValueError, OSError) as exc:
                 raise NodeConfigError(f"fuse_sgbm_config {p('fuse_sgbm_config')}: {str(exc).splitlines()[0]}") from None
         try:
@@ -439,8 +440,9 @@ class DisparityNode(Node):
                                 occlusion=s["occlusion"], onnx_path=p("onnx_path") or None,
                                 fill_inconsistent=s["fill_inconsistent"], lr_blend=p("lr_blend"),
                                 precision=s["precision"], fuse_sgbm=s["fuse_sgbm"], fuse_bm=s["fuse_bm"],
-                                fusion=fusion if s["fuse_sgbm"] else None,
-                                sgbm_select=select if s["fuse_sgbm"] else None)
+                                fusion=options.get("fusion") if s["fuse_sgbm"] else None,
+                                sgbm_select=options.get("sgbm_select") if s["fuse_sgbm"] else None,
+                                planes=options.get("planes") if s["fuse_sgbm"] else None)
         except (ValueError, RuntimeError, ImportError, OSError) as exc:
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise NodeConfigError(f"cannot load the model: {first}") from None

@@ -1,0 +1,125 @@
+"""Plane completion: where no classical matcher is confident, the plane of the pixel's image segment.
+
+Segment-based stereo (Tao, Sawhney and Kumar, ICCV 2001; Klaus, Sormann and Karner, ICPR 2006): a
+region of uniform colour usually lies on one surface, and most surfaces seen up close are planes
+(walls, boards, the road, a car's door). The left image is cut into such regions by Felzenszwalb and
+Huttenlocher's graph segmentation (scikit-image); in each one a plane ``d = a x + b y + c`` is fitted
+to the confident classical matches by iteratively reweighted least squares (Cauchy weights, so a
+few wrong matches do not pull it), and where the fit holds (enough matches, most of them within
+``inlier_px`` of the plane) it replaces the disparity of the segment's other pixels that differ
+from it by more than ``min_gap``. It mends what the network gets wrong on large untextured surfaces,
+where the matchers are confident only along the edges (docs/EXPERIMENTS.md, "planes of image
+segments"). Settings: :class:`PlaneConfig`, defaults in config/fusion.yaml, section ``planes``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+COORD_UNIT = 100.0  # plane coordinates in hundreds of pixels: the normal equations stay well scaled
+SLOPE_RIDGE = 1e-3  # a pull towards a fronto-parallel plane where the matches hardly span the segment
+
+
+class PlaneError(ValueError):
+    """Unusable plane-completion settings."""
+
+
+@dataclass
+class PlaneConfig:
+    """Plane completion's settings (module doc); no defaults here: they are config/fusion.yaml's ``planes``."""
+
+    enabled: bool
+    resolution: float    # segment the left image resized by this factor (0.5: four times fewer pixels)
+    scale: float         # Felzenszwalb's scale: larger, bigger segments
+    sigma: float         # Gaussian smoothing before segmenting, px
+    min_size: int        # smallest segment, px (at the segmenting resolution)
+    min_matches: int     # a segment needs this many confident matches ...
+    min_share: float     # ... and this share of its pixels matched
+    inlier_px: float     # a match within this of the plane is an inlier ...
+    min_inliers: float   # ... and the plane holds where this share of the matches are
+    min_gap: float       # replace only where the disparity differs from the plane by more, px
+    cauchy_px: float     # scale of the Cauchy weights of the robust fit, px
+    iterations: int      # reweighted least-squares rounds
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "PlaneConfig":
+        """The shipped defaults overridden by ``cfg`` (unknown keys and bad values are an error)."""
+        from cot_stereo_ros.config import shipped_settings
+
+        out = shipped_settings(cls, "fusion.yaml", "planes", cfg, "planes", PlaneError)
+        if not isinstance(out.enabled, bool):
+            raise PlaneError(f"planes enabled must be true or false, got {out.enabled!r}")
+        if not 0 < out.resolution <= 1 or out.scale <= 0 or out.sigma < 0 or out.min_size < 1:
+            raise PlaneError("planes needs resolution in (0, 1], scale > 0, sigma >= 0 and min_size >= 1")
+        if out.min_matches < 3 or not 0 <= out.min_share <= 1 or not 0 <= out.min_inliers <= 1:
+            raise PlaneError("planes needs min_matches >= 3 (a plane has three unknowns) and min_share and "
+                             "min_inliers in [0, 1]")
+        if out.inlier_px <= 0 or out.min_gap < 0 or out.cauchy_px <= 0 or out.iterations < 1:
+            raise PlaneError("planes needs inlier_px > 0, min_gap >= 0, cauchy_px > 0 and iterations >= 1")
+        return out
+
+
+def segments(left: np.ndarray, cfg: PlaneConfig) -> np.ndarray:
+    """Felzenszwalb-Huttenlocher segment labels (0..n-1, int64) of an HxWx3 uint8 image, at full size."""
+    from skimage.segmentation import felzenszwalb
+
+    h, w = left.shape[:2]
+    small = left
+    if cfg.resolution < 1:
+        size = (max(1, round(w * cfg.resolution)), max(1, round(h * cfg.resolution)))
+        small = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
+    labels = felzenszwalb(small, scale=cfg.scale, sigma=cfg.sigma, min_size=cfg.min_size).astype(np.int32)
+    if small is not left:
+        labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
+    return labels.astype(np.int64)
+
+
+def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px: float,
+               iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """A robust plane per segment through ``disp`` at the ``mask`` pixels: coefficients (n, 3) of
+    ``d = a x + b y + c`` (x, y in units of ``COORD_UNIT`` px) and the residual of each masked pixel
+    (in ``np.nonzero(mask)`` order). All segments are solved at once from their normal equations."""
+    n = int(labels.max()) + 1
+    ys, xs = np.nonzero(mask)
+    lab, d = labels[ys, xs], disp[ys, xs].astype(np.float64)
+    x, y, one = xs / COORD_UNIT, ys / COORD_UNIT, np.ones(len(xs))
+    weight = one.copy()
+    coef = np.zeros((n, 3))
+    residual = d
+    for _ in range(iterations):
+        def total(v: np.ndarray) -> np.ndarray:
+            return np.bincount(lab, weights=weight * v, minlength=n)
+
+        a = np.empty((n, 3, 3))
+        a[:, 0, 0], a[:, 1, 1], a[:, 2, 2] = total(x * x) + SLOPE_RIDGE, total(y * y) + SLOPE_RIDGE, total(one) + 1e-9
+        a[:, 0, 1] = a[:, 1, 0] = total(x * y)
+        a[:, 0, 2] = a[:, 2, 0] = total(x)
+        a[:, 1, 2] = a[:, 2, 1] = total(y)
+        b = np.stack([total(x * d), total(y * d), total(d)], axis=1)
+        coef = np.linalg.solve(a, b[..., None])[..., 0]
+        residual = d - (coef[lab, 0] * x + coef[lab, 1] * y + coef[lab, 2])
+        weight = 1.0 / (1.0 + (residual / cauchy_px) ** 2)
+    return coef, residual
+
+
+def complete_planes(disp: np.ndarray, left: np.ndarray, confident: np.ndarray, keep: np.ndarray,
+                    cfg: PlaneConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``disp`` with each segment's plane (fitted to ``disp`` at the ``confident`` pixels) put where
+    the fit holds, the pixel is not in ``keep`` and ``disp`` differs from the plane by more than
+    ``min_gap``; and the mask of the pixels it changed."""
+    labels = segments(left, cfg)
+    coef, residual = fit_planes(labels, disp, confident, cfg.cauchy_px, cfg.iterations)
+    n = len(coef)
+    size = np.bincount(labels.ravel(), minlength=n)
+    lab = labels[confident]
+    matches = np.bincount(lab, minlength=n)
+    inliers = np.bincount(lab, weights=(np.abs(residual) < cfg.inlier_px).astype(np.float64), minlength=n)
+    holds = (matches >= cfg.min_matches) & (matches >= cfg.min_share * size) & (inliers >= cfg.min_inliers * matches)
+    h, w = disp.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    plane = (coef[labels, 0] * (xs / COORD_UNIT) + coef[labels, 1] * (ys / COORD_UNIT) + coef[labels, 2])
+    put = holds[labels] & ~keep & (plane > 0) & ~(np.abs(disp - plane) <= cfg.min_gap)
+    return np.where(put, plane, disp).astype(np.float32), put

@@ -1,0 +1,120 @@
+"""Plane completion of the fusion (cot_stereo_ros.planes)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cot_stereo_ros.planes import PlaneConfig, PlaneError, complete_planes, fit_planes, segments
+
+H, W = 60, 120
+
+
+def two_regions() -> tuple[np.ndarray, np.ndarray]:
+    """An image of two flat colours (left and right halves, a little noise) and its true disparity:
+    a slanted plane on the left half, a fronto-parallel one on the right."""
+    rng = np.random.default_rng(0)
+    image = np.zeros((H, W, 3), np.uint8)
+    image[:, : W // 2] = (200, 60, 40)
+    image[:, W // 2:] = (30, 90, 210)
+    image = np.clip(image + rng.integers(-3, 4, image.shape), 0, 255).astype(np.uint8)
+    ys, xs = np.mgrid[0:H, 0:W]
+    truth = np.where(xs < W // 2, 10.0 + 0.05 * xs + 0.1 * ys, 30.0).astype(np.float32)
+    return image, truth
+
+
+def test_a_segment_gets_the_plane_of_its_confident_matches_despite_outliers():
+    image, truth = two_regions()
+    rng = np.random.default_rng(1)
+    confident = rng.random((H, W)) < 0.2
+    disp = truth + 8.0  # the network is wrong everywhere ...
+    disp[confident] = truth[confident]  # ... the matchers right where they are confident,
+    wrong = confident & (rng.random((H, W)) < 0.1)
+    disp[wrong] += 25.0  # but for a tenth of their matches
+    out, put = complete_planes(disp, image, confident, confident, PlaneConfig.from_dict())
+    assert not (put & confident).any() and put.sum() > 0.95 * (~confident).sum()  # all but thin border segments
+    np.testing.assert_allclose(out[put], truth[put], atol=0.05)
+    np.testing.assert_array_equal(out[~put], disp[~put])  # kept pixels never change
+
+
+def test_no_plane_where_the_matches_do_not_lie_on_one():
+    image, truth = two_regions()
+    rng = np.random.default_rng(2)
+    confident = rng.random((H, W)) < 0.2
+    disp = truth + 8.0
+    disp[confident] = np.where(rng.random(confident.sum()) < 0.5, 10.0, 40.0)  # two depths in each segment
+    out, put = complete_planes(disp, image, confident, confident, PlaneConfig.from_dict())
+    assert not put.any()
+    np.testing.assert_array_equal(out, disp)
+
+
+def test_no_plane_from_too_few_matches_and_none_where_it_already_agrees():
+    image, truth = two_regions()
+    confident = np.zeros((H, W), bool)
+    confident[5:9, 5:9] = True  # 16 matches in the left half: fewer than min_matches
+    disp = truth + 8.0
+    disp[confident] = truth[confident]
+    cfg = PlaneConfig.from_dict()
+    assert confident.sum() < cfg.min_matches
+    out, put = complete_planes(disp, image, confident, confident, cfg)
+    assert not put.any()
+    confident[:, W // 2:] = True  # the right half fully matched
+    near = truth + 0.5  # within min_gap of the plane: left as it is
+    near[confident] = truth[confident]
+    out, put = complete_planes(near, image, confident, confident, cfg)
+    assert not put[:, W // 2:].any()
+
+
+def test_fit_planes_recovers_each_segments_plane():
+    labels = np.zeros((H, W), np.int64)
+    labels[:, W // 2:] = 1
+    ys, xs = np.mgrid[0:H, 0:W]
+    disp = np.where(labels == 0, 5.0 + 0.2 * xs - 0.1 * ys, 50.0 - 0.3 * ys)
+    mask = (xs + ys) % 3 == 0
+    coef, residual = fit_planes(labels, disp, mask, cauchy_px=2.0, iterations=3)
+    np.testing.assert_allclose(coef[0], [20.0, -10.0, 5.0], atol=1e-3)  # per 100 px
+    np.testing.assert_allclose(coef[1][:2], [0.0, -30.0], atol=1e-3)
+    assert np.abs(residual).max() < 1e-2
+
+
+def test_segments_follow_colour_at_full_and_half_resolution():
+    image, _ = two_regions()
+    for resolution in (1.0, 0.5):
+        labels = segments(image, PlaneConfig.from_dict({"resolution": resolution}))
+        assert labels.shape == (H, W)
+        left, right = labels[:, : W // 2 - 3], labels[:, W // 2 + 3:]
+        assert not set(np.unique(left)) & set(np.unique(right))  # no segment crosses the colour edge
+        for side in (left, right):
+            assert np.bincount(side.ravel()).max() > 0.9 * side.size  # each flat colour mostly one segment
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"enabled": "yes"}, "true or false"), ({"min_matchs": 3}, "unknown planes key"),
+    ({"resolution": 0}, "resolution in"), ({"min_matches": 2}, "min_matches >= 3"),
+    ({"min_inliers": 1.5}, "min_inliers in"), ({"inlier_px": 0}, "inlier_px > 0"), ("on", "must be a mapping")])
+def test_bad_settings_are_refused_with_what_is_wrong(bad, message):
+    with pytest.raises(PlaneError, match=message):
+        PlaneConfig.from_dict(bad)
+
+
+def test_the_engine_ends_its_sgbm_fusion_with_the_planes_unless_disabled():
+    from cot_stereo_ros.engine import StereoEngine
+
+    engine = StereoEngine(None, fuse_sgbm=True)
+    assert engine.planes.enabled and "planes of image segments" in engine.describe()
+    off = StereoEngine(None, fuse_sgbm=True, planes={"enabled": False})
+    assert "planes" not in off.describe()
+    with pytest.raises(ValueError, match="unknown planes key"):
+        StereoEngine(None, fuse_sgbm=True, planes={"scal": 10})
+    assert StereoEngine(None, fuse_bm=True).planes is None  # StereoBM's cheap fusion goes without
+
+
+def test_a_fusion_file_carries_plane_settings_and_bad_ones_are_refused(tmp_path):
+    from cot_stereo_ros.confident import fusion_file
+
+    good = tmp_path / "fusion.yaml"
+    good.write_text("uniqueness: 20\nplanes: {enabled: false, min_inliers: 0.7}\n")
+    assert fusion_file(good) == {"fusion": {"uniqueness": 20}, "sgbm_select": None,
+                                 "planes": {"enabled": False, "min_inliers": 0.7}}
+    (tmp_path / "bad.yaml").write_text("planes: {min_inlier: 0.7}\n")
+    with pytest.raises(ValueError, match="unknown planes key"):
+        fusion_file(tmp_path / "bad.yaml")
