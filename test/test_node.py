@@ -675,16 +675,20 @@ def test_executable_answers_over_dds(ros_context, trained, tmp_path):
             end = time.monotonic() + 0.5
             while not served() and time.monotonic() < end:
                 executor.spin_once(timeout_sec=0.05)
-        log.seek(0)
-        assert served(), f"no disparity with camera_info from the disparity_node process; its log:\n{log.read()}"
-        assert served()[0].f == pytest.approx(s.rig.f) and served()[0].image.width == s.left.shape[1]
-        log.seek(0)
+
+        def node_log() -> str:
+            log.seek(0)
+            return f"the disparity_node process's log:\n{log.read()}"
+
+        assert served(), f"no disparity with camera_info in 90 s (exit code {proc.poll()}); {node_log()}"
+        first = served()[0]
+        assert first.f == pytest.approx(s.rig.f) and first.image.width == s.left.shape[1], (first.f, node_log())
         from cot_stereo_ros.engine import LR_BLEND
 
         # the shipped defaults (fill_inconsistent: true, lr_blend = the engine's validated value) reached the engine
-        assert f"left-right fill (blend {LR_BLEND:g})" in log.read()
+        assert f"left-right fill (blend {LR_BLEND:g})" in node_log(), node_log()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=20) == 0
+        assert proc.wait(timeout=20) == 0, f"exit code {proc.returncode} on SIGINT; {node_log()}"
     finally:
         if proc.poll() is None:
             proc.kill()
