@@ -15,9 +15,10 @@ disparity_node:
     precision: auto           # auto (fp16 on CUDA, fp32 on CPU) | fp32 | bf16 (CPUs with AVX512-BF16/AMX: faster) | fp16
     fill_inconsistent: true   # left-right check + background fill of failing pixels (costs the right-view pass)
     lr_blend: 0.5             # fill_inconsistent: right view's weight where the views agree (0 = left alone)
-    fuse_sgbm: true           # SGBM's confident matches (and its census-chosen others) replace the network's disparity (three SGBM runs per frame)
+    fuse_sgbm: true           # SGBM's confident matches (and its census-chosen others) replace the network's disparity (three SGBM runs per frame),
+                              # then planes fitted to them per image segment (config/fusion.yaml, planes; about 0.8 s per 1242x375 frame here)
     fuse_sgbm_config: ""      # YAML over config/train.yaml's proxy section (the confidence tests), and optionally
-                              # sgbm_select: over config/fusion.yaml's census-cost choice; "" = shipped
+                              # sgbm_select: and planes: over config/fusion.yaml's; "" = shipped
     fuse_bm: false            # StereoBM's confident matches instead (one cheap run; config/fusion.yaml; profile balanced)
     image_transport: raw      # raw (Image) | compressed (CompressedImage on <topic>/compressed)
     # --- synchronisation (names as stereo_image_proc's disparity node; runtime) ---

@@ -97,8 +97,9 @@ PARAMS: dict[str, _Spec] = {
                                "right-view pass on every frame", True),
     "fuse_sgbm": _Spec("where OpenCV SGBM's match passes the proxy labels' confidence tests (uniqueness, a "
                        "mirrored left-right check, speckles), it replaces the network's disparity, and elsewhere "
-                       "its unfiltered match where its census cost is clearly lower; three SGBM runs per frame",
-                       True),
+                       "its unfiltered match where its census cost is clearly lower, then planes fitted to the "
+                       "confident matches per image segment (config/fusion.yaml, planes); three SGBM runs and a "
+                       "segmentation per frame", True),
     "fuse_sgbm_config": _Spec("a YAML file of confidence tests for fuse_sgbm, over config/train.yaml's proxy "
                               "section (e.g. {lr_tolerance: 0.0}: one SGBM run, OpenCV's own check only), and "
                               "optionally sgbm_select: over config/fusion.yaml's census-cost choice (e.g. "
