@@ -32,6 +32,8 @@ proxy:                  # confident classical matches, cot_stereo_ros.proxy.Prox
   speckle_range: 2
   min_disparity: 1.0    # drop matches below this (far field, sky)
   agree_network: null   # keep only matches the starting network agrees with within this many px (null: off)
+  planes: false         # also label the pixels of image segments whose matches lie on a plane, by that plane
+                        # (cot_stereo_ros.planes, config/fusion.yaml's planes settings)
 schedule:
   epochs: 20            # T_max in epochs (used when steps is null)
   steps: null           # T_max in optimiser steps (wins over epochs)

@@ -12,7 +12,11 @@ section ``proxy``):
 - ``speckle_size`` / ``speckle_range``: SGBM's speckle filter (small disconnected blobs dropped);
 - ``min_disparity``: matches below this many pixels are dropped (the far field and the sky);
 - ``agree_network``: optionally, a match is kept only where a reference network agrees within
-  this many pixels (null: off).
+  this many pixels (null: off);
+- ``planes``: optionally, the kept matches densified by the planes of image segments
+  (:func:`cot_stereo_ros.planes.complete_planes`, config/fusion.yaml's ``planes`` settings): in a
+  segment whose matches lie on a plane, its other pixels are labelled by the plane too (false:
+  off; the engine's fusion has its own plane step and leaves this off).
 
 How often the kept matches are right, per real set: docs/BENCHMARKS.md ("Proxy labels").
 
@@ -62,6 +66,7 @@ class ProxyConfig:
     speckle_range: int
     min_disparity: float
     agree_network: float | None
+    planes: bool
 
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "ProxyConfig":
@@ -73,6 +78,8 @@ class ProxyConfig:
             raise ProxyError("proxy lr_tolerance, uniqueness and min_disparity must be >= 0")
         if out.agree_network is not None and not out.agree_network > 0:
             raise ProxyError(f"proxy agree_network must be a tolerance > 0 px or null, got {out.agree_network!r}")
+        if not isinstance(out.planes, bool):
+            raise ProxyError(f"proxy planes must be true or false, got {out.planes!r}")
         return out
 
 
@@ -254,4 +261,10 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
             raise ProxyError("proxy agree_network is set but no reference network was given")
         ref = np.asarray(reference(left, right), np.float32)
         ok &= np.abs(ref - d_l) <= cfg.agree_network
+    if cfg.planes:
+        from cot_stereo_ros.planes import PlaneConfig, complete_planes
+
+        d_l, put = complete_planes(np.where(ok, d_l, np.nan).astype(np.float32), left, ok, ok,
+                                   PlaneConfig.from_dict({"enabled": True}))
+        ok = ok | put
     return np.where(ok, d_l, 0.0).astype(np.float32), ok

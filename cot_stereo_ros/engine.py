@@ -257,6 +257,8 @@ class StereoEngine:
             self.fusion = ProxyConfig.from_dict(fusion)  # ProxyError: a ValueError
             if self.fusion.agree_network is not None:
                 raise ValueError("fusion: agree_network compares SGBM with the network it would replace; leave it null")
+            if self.fusion.planes:
+                raise ValueError("fusion: planes is the fusion's own last step (the planes settings); leave proxy planes false")
             self.selection = SelectConfig.from_dict(sgbm_select)
         if fuse_bm or bm_fusion is not None:
             from .confident import BMConfig

@@ -118,3 +118,23 @@ def test_a_fusion_file_carries_plane_settings_and_bad_ones_are_refused(tmp_path)
     (tmp_path / "bad.yaml").write_text("planes: {min_inlier: 0.7}\n")
     with pytest.raises(ValueError, match="unknown planes key"):
         fusion_file(tmp_path / "bad.yaml")
+
+
+def test_proxy_labels_densified_by_the_planes_cover_more_and_stay_right():
+    from cot_stereo_ros.confident import ProxyConfig, proxy_labels
+    from cot_stereo_ros.engine import StereoEngine
+    from cot_stereo_ros.synthetic.scenes import render_pair
+
+    s = render_pair(3, {"render_scale": 0.5})
+    plain, kept = proxy_labels(s.left, s.right, ProxyConfig.from_dict())
+    dense, covered = proxy_labels(s.left, s.right, ProxyConfig.from_dict({"planes": True}))
+    assert (covered >= kept).all() and covered.mean() > kept.mean() + 0.02
+    np.testing.assert_array_equal(dense[kept], plain[kept])
+    added = covered & ~kept & s.valid & ~s.occ_left
+    error = np.abs(dense - s.disp_left)[added]
+    assert added.sum() > 100 and (error > 3).mean() < 0.15  # the planes' labels are mostly right
+    assert (dense[~covered] == 0).all()
+    with pytest.raises(ValueError, match="planes must be true or false"):
+        ProxyConfig.from_dict({"planes": "yes"})
+    with pytest.raises(ValueError, match="leave proxy planes false"):
+        StereoEngine(None, fuse_sgbm=True, fusion={"planes": True})
