@@ -22,6 +22,7 @@ import json
 import os
 import tempfile
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -34,6 +35,7 @@ from .choices import BACKENDS, FILL_ORDERS, OCCLUSION, PRECISIONS
 from .metrics import kitti_fill
 from .models import StereoModel
 from .occlusion import estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
+from .planes import complete_planes, segments
 from .onnx_export import ONNX_OPSET, export_onnx, model_and_meta  # noqa: F401  (export_onnx: public API here too)
 
 LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/EXPERIMENTS.md)
@@ -306,6 +308,7 @@ class StereoEngine:
             self._onnx = (_OnnxRunner(self.model, onnx_path, self.threads, int8_from)
                           if backend == "onnxruntime" else None)
         self._lock = threading.Lock()  # one inference at a time (torch threads are process-wide)
+        self._segment_pool: ThreadPoolExecutor | None = None
 
     # -- what the node logs and the messages need --------------------------------------------------
     @property
@@ -403,6 +406,9 @@ class StereoEngine:
         lnp, rnp = scale_images(lnp, self.scale), scale_images(rnp, self.scale)
         hs, ws = lnp.shape[1:3]
         lt, rt = image_tensor(lnp), image_tensor(rnp)
+        segmenting = None
+        if self.fuse_sgbm and self.planes.enabled:  # the left images' segments, meanwhile (single-threaded)
+            segmenting = self._segmenter().submit(lambda: [segments(im, self.planes) for im in full[0]])
         with self._lock, torch.inference_mode():
             occ = None
             if two_views:  # right view = flip(net(flip(R), flip(L))), batched with the left pass
@@ -430,7 +436,8 @@ class StereoEngine:
                 to_fill = _resize_batch(to_fill.astype(np.uint8), w, h, cv2.INTER_NEAREST).astype(bool)
         if fusing:
             fills = [None] * n if to_fill is None else list(to_fill)
-            fused = [self._fused(d, lf, rf, ok) for d, lf, rf, ok in zip(disp_np, *full, fills)]
+            labels = [None] * n if segmenting is None else segmenting.result()
+            fused = [self._fused(d, lf, rf, ok, lab) for d, lf, rf, ok, lab in zip(disp_np, *full, fills, labels)]
             disp_np = np.stack([d for d, _ in fused])
             self.fused_share = float(np.mean([share for _, share in fused]))
         if not batched:
@@ -438,16 +445,23 @@ class StereoEngine:
             occ_np = occ_np[0] if occ_np is not None else None
         return StereoOutput(disparity=disp_np, occlusion=occ_np)
 
+    def _segmenter(self) -> ThreadPoolExecutor:
+        """One worker thread for the planes' segmentation, which needs only the left image and so
+        runs while the network and SGBM do (on a core they leave idle); made on first use."""
+        if self._segment_pool is None:
+            self._segment_pool = ThreadPoolExecutor(1, thread_name_prefix="segments")
+        return self._segment_pool
+
     def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray,
-               consistent: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+               consistent: np.ndarray | None = None, labels: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """``disp`` with the classical matchers' confident matches in their place (``fuse_sgbm``
         first, then ``fuse_bm`` where SGBM is not confident), the pixels neither ``consistent`` nor
         matched filled from their row neighbours (``consistent`` None: ``disp`` is filled already),
         then SGBM's unfiltered match where its census cost is clearly lower than the network's
         (filled) disparity's, then the plane completion (:mod:`.planes`, fitted to the confident
-        matches); and the share of pixels the matchers took."""
+        matches; ``labels``: the left image's segments if computed already); and the share of
+        pixels the matchers took."""
         from .confident import bm_confident, proxy_labels, select_by_cost
-        from .planes import complete_planes
 
         out, confident = disp, np.zeros(disp.shape, bool)
         for on, match, cfg in ((self.fuse_bm, bm_confident, self.bm_fusion), (self.fuse_sgbm, proxy_labels, self.fusion)):
@@ -462,7 +476,7 @@ class StereoEngine:
             match, chosen = select_by_cost(network, confident, left, right, self.fusion, self.selection)
             out, taken = np.where(chosen, match, out), confident | chosen
         if self.fuse_sgbm and self.planes.enabled:
-            out, _ = complete_planes(out, left, confident, taken, self.planes)
+            out, _ = complete_planes(out, left, confident, taken, self.planes, labels)
         return out.astype(np.float32, copy=False), float(taken.mean())
 
 

@@ -106,11 +106,12 @@ def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px
 
 
 def complete_planes(disp: np.ndarray, left: np.ndarray, confident: np.ndarray, keep: np.ndarray,
-                    cfg: PlaneConfig) -> tuple[np.ndarray, np.ndarray]:
+                    cfg: PlaneConfig, labels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``disp`` with each segment's plane (fitted to ``disp`` at the ``confident`` pixels) put where
     the fit holds, the pixel is not in ``keep`` and ``disp`` differs from the plane by more than
-    ``min_gap``; and the mask of the pixels it changed."""
-    labels = segments(left, cfg)
+    ``min_gap``; and the mask of the pixels it changed. ``labels``: :func:`segments` of ``left``
+    computed already (None: computed here)."""
+    labels = segments(left, cfg) if labels is None else labels
     coef, residual = fit_planes(labels, disp, confident, cfg.cauchy_px, cfg.iterations)
     n = len(coef)
     size = np.bincount(labels.ravel(), minlength=n)

@@ -138,3 +138,21 @@ def test_proxy_labels_densified_by_the_planes_cover_more_and_stay_right():
         ProxyConfig.from_dict({"planes": "yes"})
     with pytest.raises(ValueError, match="leave proxy planes false"):
         StereoEngine(None, fuse_sgbm=True, fusion={"planes": True})
+
+
+def test_the_engines_planes_are_the_plane_completion_of_its_fusion_for_every_pair_of_a_batch():
+    from cot_stereo_ros.confident import proxy_labels
+    from cot_stereo_ros.engine import StereoEngine
+    from cot_stereo_ros.synthetic.scenes import render_pair
+
+    s = render_pair(4, {"render_scale": 0.4})
+    kw = dict(occlusion="none", fuse_sgbm=True, sgbm_select={"enabled": False})
+    before = StereoEngine(None, planes={"enabled": False}, **kw).infer(s.left, s.right).disparity
+    engine = StereoEngine(None, **kw)  # the segmentation runs on the engine's worker thread
+    _, confident = proxy_labels(s.left, s.right)
+    expected, put = complete_planes(before, s.left, confident, confident, PlaneConfig.from_dict())
+    assert put.mean() > 0.01
+    np.testing.assert_array_equal(engine.infer(s.left, s.right).disparity, expected)
+    batch = engine.infer(np.stack([s.left, s.left[:, ::-1].copy()]), np.stack([s.right, s.right[:, ::-1].copy()]))
+    # a batch of two convolves a little differently (1e-5 px), which may tip a pixel across min_gap
+    assert np.isclose(batch.disparity[0], expected, atol=1e-3).mean() > 0.999
