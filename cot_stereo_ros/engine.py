@@ -35,7 +35,7 @@ from .choices import BACKENDS, FILL_ORDERS, OCCLUSION, PRECISIONS
 from .metrics import kitti_fill
 from .models import StereoModel
 from .occlusion import estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
-from .planes import complete_planes, segments
+from .planes import PlaneConfig, complete_planes, segments
 from .onnx_export import ONNX_OPSET, export_onnx, model_and_meta  # noqa: F401  (export_onnx: public API here too)
 
 LR_BLEND = 0.5  # weight of the right view's estimate where the views agree (chosen on validation, docs/EXPERIMENTS.md)
@@ -268,8 +268,6 @@ class StereoEngine:
             self.bm_fusion = BMConfig.from_dict(bm_fusion)
         self.planes = None  # planes.PlaneConfig of fuse_sgbm
         if fuse_sgbm or planes is not None:
-            from .planes import PlaneConfig
-
             self.planes = PlaneConfig.from_dict(planes)  # PlaneError: a ValueError
         self.threads = threads or None
         self.device = _resolve_device(device) if backend == "torch" else torch.device("cpu")
