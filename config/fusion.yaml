@@ -35,7 +35,8 @@ sgbm_select:
 # (bench/bench_planes.py; docs/EXPERIMENTS.md, "planes of image segments"); the real set reports it.
 planes:
   enabled: true
-  resolution: 1.0         # segment the left image resized by this (0.5: faster, coarser)
+  resolution: 1.0         # segment the left image resized by this (0.5: faster, coarser) ...
+  max_pixels: 600000      # ... or by less, to at most this many pixels (1242x375 is 466k; 1920x1080 goes to 0.54)
   scale: 100              # Felzenszwalb's scale: larger, bigger segments
   sigma: 0.8              # smoothing before segmenting, px
   min_size: 25            # smallest segment, px

@@ -32,7 +32,8 @@ class PlaneConfig:
     """Plane completion's settings (module doc); no defaults here: they are config/fusion.yaml's ``planes``."""
 
     enabled: bool
-    resolution: float    # segment the left image resized by this factor (0.5: four times fewer pixels)
+    resolution: float    # segment the left image resized by this factor (0.5: four times fewer pixels) ...
+    max_pixels: int      # ... and by less where it would still have more pixels than this (cost grows with them)
     scale: float         # Felzenszwalb's scale: larger, bigger segments
     sigma: float         # Gaussian smoothing before segmenting, px
     min_size: int        # smallest segment, px (at the segmenting resolution)
@@ -52,8 +53,9 @@ class PlaneConfig:
         out = shipped_settings(cls, "fusion.yaml", "planes", cfg, "planes", PlaneError)
         if not isinstance(out.enabled, bool):
             raise PlaneError(f"planes enabled must be true or false, got {out.enabled!r}")
-        if not 0 < out.resolution <= 1 or out.scale <= 0 or out.sigma < 0 or out.min_size < 1:
-            raise PlaneError("planes needs resolution in (0, 1], scale > 0, sigma >= 0 and min_size >= 1")
+        if not 0 < out.resolution <= 1 or out.scale <= 0 or out.sigma < 0 or out.min_size < 1 or out.max_pixels < 1:
+            raise PlaneError("planes needs resolution in (0, 1], max_pixels >= 1, scale > 0, sigma >= 0 and "
+                             "min_size >= 1")
         if out.min_matches < 3 or not 0 <= out.min_share <= 1 or not 0 <= out.min_inliers <= 1:
             raise PlaneError("planes needs min_matches >= 3 (a plane has three unknowns) and min_share and "
                              "min_inliers in [0, 1]")
@@ -62,14 +64,20 @@ class PlaneConfig:
         return out
 
 
+def segment_resolution(h: int, w: int, cfg: PlaneConfig) -> float:
+    """The factor an HxW image is segmented at: ``resolution``, or less to stay within ``max_pixels``."""
+    return min(cfg.resolution, float(np.sqrt(cfg.max_pixels / (h * w))))
+
+
 def segments(left: np.ndarray, cfg: PlaneConfig) -> np.ndarray:
     """Felzenszwalb-Huttenlocher segment labels (0..n-1, int64) of an HxWx3 uint8 image, at full size."""
     from skimage.segmentation import felzenszwalb
 
     h, w = left.shape[:2]
     small = left
-    if cfg.resolution < 1:
-        size = (max(1, round(w * cfg.resolution)), max(1, round(h * cfg.resolution)))
+    factor = segment_resolution(h, w, cfg)
+    if factor < 1:
+        size = (max(1, round(w * factor)), max(1, round(h * factor)))
         small = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
     labels = felzenszwalb(small, scale=cfg.scale, sigma=cfg.sigma, min_size=cfg.min_size).astype(np.int32)
     if small is not left:

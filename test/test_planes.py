@@ -87,9 +87,22 @@ def test_segments_follow_colour_at_full_and_half_resolution():
             assert np.bincount(side.ravel()).max() > 0.9 * side.size  # each flat colour mostly one segment
 
 
+def test_large_images_are_segmented_within_max_pixels():
+    from cot_stereo_ros.planes import segment_resolution
+
+    cfg = PlaneConfig.from_dict()
+    assert segment_resolution(375, 1242, cfg) == cfg.resolution == 1.0  # KITTI size: as configured
+    factor = segment_resolution(1080, 1920, cfg)
+    assert factor < 1 and (1080 * factor) * (1920 * factor) == pytest.approx(cfg.max_pixels)
+    image, _ = two_regions()
+    small = PlaneConfig.from_dict({"max_pixels": H * W // 4})  # as if the image were four times too large
+    assert segment_resolution(H, W, small) == pytest.approx(0.5)
+    assert segments(image, small).shape == (H, W)
+
+
 @pytest.mark.parametrize("bad, message", [
     ({"enabled": "yes"}, "true or false"), ({"min_matchs": 3}, "unknown planes key"),
-    ({"resolution": 0}, "resolution in"), ({"min_matches": 2}, "min_matches >= 3"),
+    ({"resolution": 0}, "resolution in"), ({"max_pixels": 0}, "max_pixels >= 1"), ({"min_matches": 2}, "min_matches >= 3"),
     ({"min_inliers": 1.5}, "min_inliers in"), ({"inlier_px": 0}, "inlier_px > 0"), ("on", "must be a mapping")])
 def test_bad_settings_are_refused_with_what_is_wrong(bad, message):
     with pytest.raises(PlaneError, match=message):
