@@ -40,12 +40,11 @@ def fusion_options(path: str | None) -> dict[str, Any]:
     from cot_stereo_ros.confident import fusion_file
 
     try:
-        options = fusion_file(path)
+        return fusion_file(path)
     except (ValueError, OSError) as exc:
         text = one_line(exc)
         raise FusionConfigError(f"--fuse-sgbm-config {text}" if str(path) in text
                                 else f"--fuse-sgbm-config {path}: {text}") from None
-    return options
 
 
 class FusionConfigError(ValueError):

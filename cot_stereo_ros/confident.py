@@ -42,16 +42,11 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from cot_stereo_ros.baselines import bm_matcher, grey, padded_compute, sgbm_matcher
+from cot_stereo_ros.config import shipped_settings
 
 
 class ProxyError(ValueError):
     """Unusable confidence-test settings (SGBM or StereoBM) or images."""
-
-
-def _shipped_with(cls: type, file: str, section: str, cfg: Mapping[str, Any] | None, what: str) -> Any:
-    from cot_stereo_ros.config import shipped_settings
-
-    return shipped_settings(cls, file, section, cfg, what, ProxyError)
 
 
 @dataclass
@@ -71,7 +66,7 @@ class ProxyConfig:
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "ProxyConfig":
         """The shipped defaults overridden by ``cfg`` (unknown keys are an error)."""
-        out = _shipped_with(cls, "train.yaml", "proxy", cfg, "proxy")
+        out = shipped_settings(cls, "train.yaml", "proxy", cfg, "proxy", ProxyError)
         if out.num_disp < 16 or out.block_size < 1 or out.block_size % 2 == 0:
             raise ProxyError(f"proxy needs num_disp >= 16 and an odd block_size, got {out.num_disp}, {out.block_size}")
         if out.lr_tolerance < 0 or out.uniqueness < 0 or out.min_disparity < 0:
@@ -99,7 +94,7 @@ class BMConfig:
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "BMConfig":
         """The shipped defaults overridden by ``cfg`` (unknown keys are an error)."""
-        out = _shipped_with(cls, "fusion.yaml", "bm", cfg, "StereoBM")
+        out = shipped_settings(cls, "fusion.yaml", "bm", cfg, "StereoBM", ProxyError)
         if out.num_disp < 16 or not 5 <= out.block_size <= 255 or out.block_size % 2 == 0:
             raise ProxyError(f"StereoBM needs num_disp >= 16 and an odd block_size in 5..255, got {out.num_disp}, "
                              f"{out.block_size}")
@@ -124,7 +119,7 @@ class SelectConfig:
         """The shipped defaults overridden by ``cfg`` (unknown keys are an error)."""
         from cot_stereo_ros.census import MAX_RADIUS
 
-        out = _shipped_with(cls, "fusion.yaml", "sgbm_select", cfg, "sgbm_select")
+        out = shipped_settings(cls, "fusion.yaml", "sgbm_select", cfg, "sgbm_select", ProxyError)
         if not isinstance(out.enabled, bool):
             raise ProxyError(f"sgbm_select enabled must be true or false, got {out.enabled!r}")
         whole = all(isinstance(v, int) and not isinstance(v, bool) for v in (out.census_radius, out.window))

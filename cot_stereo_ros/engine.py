@@ -332,11 +332,16 @@ class StereoEngine:
             fuse += ", SGBM's unfiltered match where its census cost is lower"
         if fuse and self.fill_inconsistent:
             fuse += f", the fill {self.fill_order} the fusion"
-        if self.fuse_sgbm and self.planes.enabled:
+        if self.plane_completion:
             fuse += ", then the planes of image segments"
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
                 f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")
+
+    @property
+    def plane_completion(self) -> bool:
+        """Whether the SGBM fusion ends with the planes of image segments."""
+        return self.fuse_sgbm and self.planes.enabled
 
     @property
     def fused_matchers(self) -> str:
@@ -405,7 +410,7 @@ class StereoEngine:
         hs, ws = lnp.shape[1:3]
         lt, rt = image_tensor(lnp), image_tensor(rnp)
         segmenting = None
-        if self.fuse_sgbm and self.planes.enabled:  # the left images' segments, meanwhile (single-threaded)
+        if self.plane_completion:  # the left images' segments, meanwhile (single-threaded)
             segmenting = self._segmenter().submit(lambda: [segments(im, self.planes) for im in full[0]])
         with self._lock, torch.inference_mode():
             occ = None
@@ -473,7 +478,7 @@ class StereoEngine:
             network = disp if consistent is None else kitti_fill(disp, consistent)
             match, chosen = select_by_cost(network, confident, left, right, self.fusion, self.selection)
             out, taken = np.where(chosen, match, out), confident | chosen
-        if self.fuse_sgbm and self.planes.enabled:
+        if self.plane_completion:
             out, _ = complete_planes(out, left, confident, taken, self.planes, labels)
         return out.astype(np.float32, copy=False), float(taken.mean())
 

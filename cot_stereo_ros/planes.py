@@ -95,9 +95,7 @@ def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px
     lab, d = labels[ys, xs], disp[ys, xs].astype(np.float64)
     x, y, one = xs / COORD_UNIT, ys / COORD_UNIT, np.ones(len(xs))
     weight = one.copy()
-    coef = np.zeros((n, 3))
-    residual = d
-    for _ in range(iterations):
+    for _ in range(iterations):  # PlaneConfig: at least one
         def total(v: np.ndarray) -> np.ndarray:
             return np.bincount(lab, weights=weight * v, minlength=n)
 
