@@ -22,6 +22,8 @@ INSTALL_REQUIRES = [
     "tensorboard==2.22.0",
     "matplotlib==3.11.2",
     "scikit-image==0.26.0",  # ships natural photographs used as scene textures
+    "scipy==1.17.1",
+    "numba==0.68.1",  # compiles the graph segmentation of the plane completion (cot_stereo_ros/segmentation.py)
 ]
 
 EXTRAS_REQUIRE = {

@@ -11,6 +11,9 @@ section ``proxy``):
   check only);
 - ``speckle_size`` / ``speckle_range``: SGBM's speckle filter (small disconnected blobs dropped);
 - ``min_disparity``: matches below this many pixels are dropped (the far field and the sky);
+- ``edge_margin`` / ``edge_step``: matches within ``edge_margin`` px of a kept match more than
+  ``edge_step`` px farther are dropped: the near side of a depth edge, where block matching
+  widens the near surface over the background beside it (foreground fattening; 0: off);
 - ``agree_network``: optionally, a match is kept only where a reference network agrees within
   this many pixels (null: off);
 - ``planes``: optionally, the kept matches densified by the planes of image segments
@@ -60,6 +63,8 @@ class ProxyConfig:
     speckle_size: int
     speckle_range: int
     min_disparity: float
+    edge_margin: int
+    edge_step: float
     agree_network: float | None
     planes: bool
 
@@ -71,6 +76,10 @@ class ProxyConfig:
             raise ProxyError(f"proxy needs num_disp >= 16 and an odd block_size, got {out.num_disp}, {out.block_size}")
         if out.lr_tolerance < 0 or out.uniqueness < 0 or out.min_disparity < 0:
             raise ProxyError("proxy lr_tolerance, uniqueness and min_disparity must be >= 0")
+        if not isinstance(out.edge_margin, int) or isinstance(out.edge_margin, bool) or out.edge_margin < 0 \
+                or not out.edge_step > 0:
+            raise ProxyError(f"proxy needs a whole edge_margin >= 0 px and edge_step > 0 px, got {out.edge_margin!r}, "
+                             f"{out.edge_step!r}")
         if out.agree_network is not None and not out.agree_network > 0:
             raise ProxyError(f"proxy agree_network must be a tolerance > 0 px or null, got {out.agree_network!r}")
         if not isinstance(out.planes, bool):
@@ -223,6 +232,16 @@ def fit_to_width(cfg: ProxyConfig, width: int) -> ProxyConfig:
     return cfg if fit == cfg.num_disp else replace(cfg, num_disp=fit)
 
 
+def near_side_of_edges(disp: np.ndarray, ok: np.ndarray, margin: int, step: float) -> np.ndarray:
+    """The ``ok`` pixels within ``margin`` px (a square) of an ``ok`` pixel whose disparity is more
+    than ``step`` px lower: the near side of a depth edge."""
+    import cv2
+
+    farthest = cv2.erode(np.where(ok, disp, np.float32(np.inf)).astype(np.float32),
+                         np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
+    return ok & (farthest < disp - step)
+
+
 def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = None,
                  reference: Reference | None = None) -> tuple[np.ndarray, np.ndarray]:
     """SGBM disparity of the left view (float32, pixels; 0 where not confident) and the confident mask.
@@ -251,6 +270,8 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
         ok_r = np.take_along_axis(raw_r >= 0, np.clip(xr, 0, w - 1), axis=1)
         ok &= inside & ok_r & (np.abs(d_l - dr_at) <= cfg.lr_tolerance)
     ok &= d_l >= max(cfg.min_disparity, 0.0)
+    if cfg.edge_margin > 0:
+        ok &= ~near_side_of_edges(d_l, ok, cfg.edge_margin, cfg.edge_step)
     if cfg.agree_network is not None:
         if reference is None:
             raise ProxyError("proxy agree_network is set but no reference network was given")

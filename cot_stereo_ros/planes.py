@@ -3,7 +3,8 @@
 Segment-based stereo (Tao, Sawhney and Kumar, ICCV 2001; Klaus, Sormann and Karner, ICPR 2006): a
 region of uniform colour usually lies on one surface, and most surfaces seen up close are planes
 (walls, boards, the road, a car's door). The left image is cut into such regions by Felzenszwalb and
-Huttenlocher's graph segmentation (scikit-image); in each one a plane ``d = a x + b y + c`` is fitted
+Huttenlocher's graph segmentation (:mod:`cot_stereo_ros.segmentation`: scikit-image's segments,
+compiled); in each one a plane ``d = a x + b y + c`` is fitted
 to the confident classical matches by iteratively reweighted least squares (Cauchy weights, so a
 few wrong matches do not pull it), and where the fit holds (enough matches, most of them within
 ``inlier_px`` of the plane) it replaces the disparity of the segment's other pixels that differ
@@ -71,7 +72,7 @@ def segment_resolution(h: int, w: int, cfg: PlaneConfig) -> float:
 
 def segments(left: np.ndarray, cfg: PlaneConfig) -> np.ndarray:
     """Felzenszwalb-Huttenlocher segment labels (0..n-1, int64) of an HxWx3 uint8 image, at full size."""
-    from skimage.segmentation import felzenszwalb
+    from cot_stereo_ros.segmentation import felzenszwalb
 
     h, w = left.shape[:2]
     small = left
@@ -79,7 +80,7 @@ def segments(left: np.ndarray, cfg: PlaneConfig) -> np.ndarray:
     if factor < 1:
         size = (max(1, round(w * factor)), max(1, round(h * factor)))
         small = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
-    labels = felzenszwalb(small, scale=cfg.scale, sigma=cfg.sigma, min_size=cfg.min_size).astype(np.int32)
+    labels = felzenszwalb(small, cfg.scale, cfg.sigma, cfg.min_size).astype(np.int32)
     if small is not left:
         labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
     return labels.astype(np.int64)

@@ -12,6 +12,7 @@ import torch
 
 from cot_stereo_ros import train_from_bag
 from cot_stereo_ros.datasets.readers import open_folder, write_image
+from cot_stereo_ros.confident import near_side_of_edges
 from cot_stereo_ros.proxy import ProxyConfig, ProxyError, ProxyLabelDataset, proxy_labels
 
 FAST = ["--steps", "2", "--batch-size", "2", "--crop", "32", "64", "--no-progress", "--device", "cpu",
@@ -63,11 +64,36 @@ def test_stricter_tests_keep_fewer_pixels(street):
     assert strict.sum() < loose.sum()
 
 
+def test_near_side_of_edges_is_the_band_beside_a_farther_match():
+    disp = np.where(np.arange(100)[None, :] < 50, 40.0, 10.0).astype(np.float32).repeat(20, axis=0)
+    ok = np.ones_like(disp, bool)
+    ok[:, 70] = False
+    disp[:, 70] = 0.0  # not a match: never a farther neighbour
+    near = near_side_of_edges(disp, ok, 2, 3.0)
+    np.testing.assert_array_equal(np.nonzero(near.any(axis=0))[0], [48, 49])
+    assert near[:, 48:50].all() and not near[~ok].any()
+    assert not near_side_of_edges(disp, ok, 2, 31.0).any()  # a step under edge_step is no edge
+
+
+def test_the_edge_margin_drops_mostly_wrong_matches(street):
+    d, ok = proxy_labels(street.left, street.right)
+    d2, ok2 = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"edge_margin": 2}))
+    truth = street.valid & ~street.occ_left
+    dropped, kept = ok & ~ok2 & truth, ok2 & truth
+    assert not (ok2 & ~ok).any() and dropped.sum() > 0.005 * ok.sum()
+    np.testing.assert_array_equal(d2[ok2], d[ok2])
+    wrong = np.abs(d - street.disp_left) > 3.0
+    assert wrong[dropped].mean() > 3 * wrong[kept].mean()
+
+
 def test_proxy_config_rejects_bad_values():
     with pytest.raises(ProxyError, match="unknown proxy key"):
         ProxyConfig.from_dict({"uniquness": 10})
     with pytest.raises(ProxyError, match="odd block_size"):
         ProxyConfig.from_dict({"block_size": 4})
+    for bad in ({"edge_margin": -1}, {"edge_margin": 1.5}, {"edge_margin": True}, {"edge_step": 0}):
+        with pytest.raises(ProxyError, match="edge_margin"):
+            ProxyConfig.from_dict(bad)
     with pytest.raises(ProxyError, match="uint8"):
         proxy_labels(np.zeros((8, 8, 3), np.float32), np.zeros((8, 8, 3), np.float32))
 
