@@ -19,10 +19,10 @@ import numpy as np
 SETTINGS = [
     ("OpenCV's checks only (uniqueness 10, lr 0)", {"uniqueness": 10, "lr_tolerance": 0}),
     ("uniqueness 10, mirrored LR check 1 px", {"uniqueness": 10, "lr_tolerance": 1.0}),
-    ("uniqueness 15, LR 1 px (shipped default)", {}),
+    ("uniqueness 15, LR 1 px, edge_margin 2 (shipped default)", {}),
+    ("shipped default without edge_margin (0: the near side of depth edges kept)", {"edge_margin": 0}),
     ("shipped default + the planes of image segments", {"planes": True}),
-    ("shipped default + edge_margin 2 (the near side of depth edges dropped)", {"edge_margin": 2}),
-    ("shipped default + edge_margin 3", {"edge_margin": 3}),
+    ("shipped default with edge_margin 3", {"edge_margin": 3}),
     ("uniqueness 25, LR 0.5 px", {"uniqueness": 25, "lr_tolerance": 0.5}),
     ("default + network agrees within 2 px", {"agree_network": 2.0}),
     ("uniqueness 25, LR 0.5 px + network within 1 px", {"uniqueness": 25, "lr_tolerance": 0.5, "agree_network": 1.0}),

@@ -12,7 +12,8 @@ Configurations (``--configs``): ``node`` (what disparity_node publishes with its
 profile accurate: the two-view pass with the left-right fill and blend, and SGBM's confident
 matches fused, and SGBM's unfiltered match where its census cost is clearly lower, then the planes
 of image segments: ``cot_stereo_ros.planes``), ``node_nosel`` (the same without that census-cost
-choice), ``node_noplanes`` (the same without the plane completion), ``node_bm`` (the same with
+choice), ``node_noplanes`` (the same without the plane completion), ``node_noedge`` (the same
+with the proxy section's ``edge_margin`` 0: SGBM's matches kept on the near side of depth edges), ``node_bm`` (the same with
 StereoBM's confident matches where SGBM is not confident: ``fuse_sgbm`` and ``fuse_bm``),
 ``nofuse`` (the same without the fusion), ``network`` (the left view's estimate alone),
 ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has it, else
@@ -53,7 +54,8 @@ import numpy as np
 from cot_stereo_ros.evaluate import json_safe
 
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
-CONFIGS = ("node", "node_nosel", "node_noplanes", "node_bm", "nofuse", "network", "realtime", "sgbm", "sgbm_padded",
+CONFIGS = ("node", "node_nosel", "node_noplanes", "node_noedge", "node_bm", "nofuse", "network", "realtime", "sgbm",
+           "sgbm_padded",
            "int8", "balanced", "balanced_nobm", "realtime@SCALE", "realtime_bm@SCALE")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
@@ -99,6 +101,8 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None],
                 eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, sgbm_select={"enabled": False})
             elif cfg == "node_noplanes":  # the same without the plane completion (the default before it)
                 eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, planes={"enabled": False})
+            elif cfg == "node_noedge":  # the same with SGBM's matches kept on the near side of depth edges
+                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, fusion={"edge_margin": 0})
             elif cfg == "node_bm":  # the same with StereoBM's matches where SGBM is not confident (both fusions)
                 eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, fuse_bm=True, **fusion)
             elif cfg == "nofuse":  # the same without the SGBM fusion (the node's default before it)

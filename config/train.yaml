@@ -31,7 +31,7 @@ proxy:                  # confident classical matches, cot_stereo_ros.proxy.Prox
   speckle_size: 200     # SGBM speckle filter window (pixels) and range
   speckle_range: 2
   min_disparity: 1.0    # drop matches below this (far field, sky)
-  edge_margin: 0        # drop matches within this many px of a match more than edge_step px farther: the near
+  edge_margin: 2        # drop matches within this many px of a match more than edge_step px farther: the near
   edge_step: 3.0        # side of a depth edge, where SGBM widens the near surface (0: off)
   agree_network: null   # keep only matches the starting network agrees with within this many px (null: off)
   planes: false         # also label the pixels of image segments whose matches lie on a plane, by that plane
