@@ -76,7 +76,7 @@ def test_near_side_of_edges_is_the_band_beside_a_farther_match():
 
 
 def test_the_edge_margin_drops_mostly_wrong_matches(street):
-    d, ok = proxy_labels(street.left, street.right)
+    d, ok = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"edge_margin": 0}))
     d2, ok2 = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"edge_margin": 2}))
     truth = street.valid & ~street.occ_left
     dropped, kept = ok & ~ok2 & truth, ok2 & truth
