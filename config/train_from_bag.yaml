@@ -37,7 +37,7 @@ report:
   figure_pairs: 3       # held-out pairs shown in before_after.png
   eval_pairs: 20        # held-out pairs used for the photometric error (the first N)
 steps: auto             # optimiser steps; auto: as many as fit in time_budget_s at the speed of a
-                        # 3-step calibration run on this machine (printed), between min_steps and max_steps
+                        # 5-step calibration run on this machine (printed), between min_steps and max_steps
 time_budget_s: 900      # training time budget (15 min); training also stops when it runs out
 min_steps: 1
 max_steps: 3000         # a cap on what --time-budget allows; 15 min on 2 cores run 600-800 co-teaching steps

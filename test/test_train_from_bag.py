@@ -84,6 +84,19 @@ def test_auto_steps_fit_the_time_budget(tiny_bag, trained, capsys, tmp_path):
     assert_one_line_error(rc, err, "steps must be a positive integer or 'auto'")
 
 
+def test_a_run_far_shorter_than_its_budget_says_so(tiny_bag, trained, capsys, tmp_path, monkeypatch):
+    """A calibration on a busy machine plans too few steps: the console names the shortfall."""
+    from cot_stereo_ros.adaptation import offline
+
+    monkeypatch.setattr(offline, "plan_steps", lambda *a, **k: (1, 300.0))  # as if a step took 300 s
+    argv = [str(tiny_bag), "--out", str(tmp_path / "short"), "--cache", str(trained.parent / "cache"), *FAST]
+    argv[argv.index("--steps") + 1] = "auto"
+    argv += ["--time-budget", "600", "--set", "report.eval_pairs=1"]
+    rc, text, err = run_cli(capsys, train_from_bag.cli, argv)
+    assert rc == 0, err
+    assert "of the 10.0 min budget" in text + err and "would fill the budget" in text + err
+
+
 def test_infer_bag_adds_disparity_and_occlusion(trained, tiny_bag, tmp_path, capsys):
     from rosbags.highlevel import AnyReader
 

@@ -12,7 +12,7 @@ and which weights were written as the output. The report (figures, markdown, JSO
 2. **check before**: the starting weights on the held-out pairs (:mod:`.check`: photometric
    error, left-right failures, and D1 against the held-out pairs' own confident SGBM matches);
 3. **train**: proxy labels computed once (when ``coteach.proxy`` > 0), the step count fitted to
-   the time budget by a 3-step calibration, then ``training.trainer.train`` (resumed when the
+   the time budget by a 5-step calibration, then ``training.trainer.train`` (resumed when the
    output folder holds an unfinished run);
 4. **blend**: the output network is ``(1 - blend)`` x the starting weights + ``blend`` x the
    trained ones (a weight-space interpolation, WiSE-FT: Wortsman et al., CVPR 2022); at 0.5 it
@@ -36,6 +36,9 @@ from typing import Any, Sequence
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+CALIBRATION_STEPS = 5  # the budget planner's timed steps: the first is a warm-up, the median of the rest decides
+UNDER_BUDGET = 0.5  # a run that finished in less than this share of its budget is reported (the calibration erred)
 
 
 class AdaptError(ValueError):
@@ -223,11 +226,13 @@ def proxy_dataset(train_set, tcfg: dict[str, Any], init: Path | None, progress: 
 
 
 def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path | None, out: Path,
-               budget: float | None) -> int:
-    """The number of optimiser steps: given, or (``auto``) what fits in the time budget.
+               budget: float | None) -> tuple[int, float | None]:
+    """The number of optimiser steps: given, or (``auto``) what fits in the time budget; and the
+    calibrated seconds per step (None when the steps were given).
 
-    ``auto`` runs the real co-teaching step 3 times (a throw-away run in ``OUT/calibration``),
-    takes the time of the steps after the first (warm-up), and fits the rest of the budget.
+    ``auto`` runs the real co-teaching step ``CALIBRATION_STEPS`` times (a throw-away run in
+    ``OUT/calibration``), takes the median time of the steps after the first (warm-up), and fits
+    the rest of the budget.
     """
     from cot_stereo_ros.training.trainer import train
 
@@ -240,12 +245,12 @@ def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path 
             raise AdaptError(f"steps must be a positive integer or 'auto', got {spec!r}") from None
         if steps < 1:
             raise AdaptError(f"steps must be >= 1, got {steps}")
-        return steps
+        return steps, None
     if budget is None:
         raise AdaptError("steps: auto needs a time budget (--time-budget SECONDS), or give --steps N")
     c = copy.deepcopy(tcfg)
-    c["schedule"]["steps"] = 3
-    c["budget"] = {"time_s": None, "steps": 3}
+    c["schedule"]["steps"] = CALIBRATION_STEPS
+    c["budget"] = {"time_s": None, "steps": CALIBRATION_STEPS}
     c["log"].update({"every": 1, "progress": False, "tensorboard": False, "val_at_start": False})
     c["checkpoint"]["every"] = 10**9
     t0 = time.monotonic()
@@ -256,12 +261,12 @@ def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path 
         shutil.rmtree(calib, ignore_errors=True)
     spent = time.monotonic() - t0
     times = [float(h["step_s"]) for h in res.history if "step_s" in h]
-    per_step = float(np.median(times[1:] if len(times) > 1 else times)) if times else spent / 3
+    per_step = float(np.median(times[1:] if len(times) > 1 else times)) if times else spent / CALIBRATION_STEPS
     left = max(budget - spent, 0.0)
     steps = int(min(max(math.floor(0.95 * left / max(per_step, 1e-6)), lo), hi))
-    log.info(f"calibration: {per_step:.2f} s per step on this machine ({fmt_time(spent)} for 3 steps): "
-             f"{steps} steps fit in the {fmt_time(budget)} budget, about {fmt_time(steps * per_step)} of training")
-    return steps
+    log.info(f"calibration: {per_step:.2f} s per step on this machine ({fmt_time(spent)} for {CALIBRATION_STEPS} "
+             f"steps): {steps} steps fit in the {fmt_time(budget)} budget, about {fmt_time(steps * per_step)} of training")
+    return steps, per_step
 
 
 def interrupted_run(train_dir: Path, resume: bool, restart: bool) -> int | None:
@@ -371,7 +376,7 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
         train_set = proxy_dataset(train_set, tcfg, init, progress)
     budget = float(cfg["time_budget_s"]) if cfg.get("time_budget_s") else None
     resumed = interrupted_run(out / "train", resume, restart)
-    steps = resumed if resumed else plan_steps(cfg, tcfg, train_set, init, out, budget)
+    steps, per_step = (resumed, None) if resumed else plan_steps(cfg, tcfg, train_set, init, out, budget)
     tcfg["schedule"]["steps"] = steps
     tcfg["budget"]["time_s"] = budget
     crop = tcfg["data"]["crop"]
@@ -385,6 +390,10 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
             raise AdaptError(f"cannot resume the run in {out / 'train'}: {exc} (--restart to start over)") from None
         raise
     t_train = time.monotonic() - t1
+    if per_step and budget and steps < int(cfg["max_steps"]) and t_train < UNDER_BUDGET * budget:
+        log.warning(f"note: training took {fmt_time(t_train)} of the {fmt_time(budget)} budget: the calibration "
+                    f"measured {per_step:.2f} s per step, the run {t_train / steps:.2f} s (a busy machine during "
+                    f"the calibration?); --steps {int(0.95 * budget * steps / t_train)} would fill the budget")
     candidate = blended(start, result.checkpoint, blend, out / "train" / "blended.pt")
     after = evaluate(candidate, pairs, eval_idx, int(rep["figure_pairs"]), device, labels) if eval_idx else None
 
