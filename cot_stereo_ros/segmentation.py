@@ -5,10 +5,11 @@ the image in [0, 1] smoothed by the same Gaussian, the same 8-neighbour colour-d
 sorted by the same ``np.argsort``, the same merge rule (an edge joins two segments when its weight
 is below both segments' internal difference plus ``scale / size``; the float32 rounding of that
 threshold included), the same removal of segments under ``min_size`` and labels numbered in the
-raster order of each segment's first pixel. Why not scikit-image's: its merge loop takes half a
-second of a KITTI frame's 1.6 s in profile accurate; compiled here by numba it takes a quarter of
-that, and with the GIL released it runs beside the network on the engine's worker thread
-(docs/EXPERIMENTS.md, "a faster segmentation"). OpenCV's implementation (opencv-contrib, which
+raster order of each segment's first pixel. Why not scikit-image's: on a KITTI frame it takes
+0.6-0.9 s of profile accurate's 1.6 s, most of it the merge loop; with the loop and the edge weights
+compiled by numba the whole takes 0.45x that time (bench/bench_segmentation.py), and with the GIL
+released it runs beside the network on the engine's worker thread (docs/EXPERIMENTS.md, "a faster
+segmentation"). OpenCV's implementation (opencv-contrib, which
 cannot be installed beside opencv-python-headless) segments differently and scored worse.
 """
 from __future__ import annotations
