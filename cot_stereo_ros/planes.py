@@ -80,10 +80,10 @@ def segments(left: np.ndarray, cfg: PlaneConfig) -> np.ndarray:
     if factor < 1:
         size = (max(1, round(w * factor)), max(1, round(h * factor)))
         small = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
-    labels = felzenszwalb(small, cfg.scale, cfg.sigma, cfg.min_size).astype(np.int32)
-    if small is not left:
-        labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
-    return labels.astype(np.int64)
+    labels = felzenszwalb(small, cfg.scale, cfg.sigma, cfg.min_size)
+    if small is not left:  # OpenCV resizes int32, not int64
+        labels = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST).astype(np.int64)
+    return labels
 
 
 def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px: float,

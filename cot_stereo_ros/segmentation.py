@@ -7,7 +7,7 @@ is below both segments' internal difference plus ``scale / size``; the float32 r
 threshold included), the same removal of segments under ``min_size`` and labels numbered in the
 raster order of each segment's first pixel. Why not scikit-image's: on a KITTI frame it takes
 0.6-0.9 s of profile accurate's 1.6 s, most of it the merge loop; with the loop and the edge weights
-compiled by numba the whole takes 0.45x that time (bench/bench_segmentation.py), and with the GIL
+compiled by numba the whole takes 0.4-0.5x that time (bench/bench_segmentation.py), and with the GIL
 released it runs beside the network on the engine's worker thread (docs/EXPERIMENTS.md, "a faster
 segmentation"). OpenCV's implementation (opencv-contrib, which
 cannot be installed beside opencv-python-headless) segments differently and scored worse.
@@ -110,10 +110,8 @@ def _merge(order: np.ndarray, costs: np.ndarray, h: int, w: int, scale: float,
     forest = np.arange(n)
     size = np.ones(n, np.int64)
     inner = np.zeros(n)
-    a_of, b_of = np.empty(len(order), np.int64), np.empty(len(order), np.int64)
     for i in range(len(order)):
         p, q = _edge(order[i], h, w)
-        a_of[i], b_of[i] = p, q
         a, b = _root(forest, p), _root(forest, q)
         if a == b:
             continue
@@ -124,7 +122,8 @@ def _merge(order: np.ndarray, costs: np.ndarray, h: int, w: int, scale: float,
             size[lo] = size[a] + size[b]
             inner[lo] = costs[i]
     for i in range(len(order)):
-        a, b = _root(forest, a_of[i]), _root(forest, b_of[i])
+        p, q = _edge(order[i], h, w)
+        a, b = _root(forest, p), _root(forest, q)
         if a != b and (size[a] < min_size or size[b] < min_size):
             lo, hi = min(a, b), max(a, b)
             forest[hi] = lo
