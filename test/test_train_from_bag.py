@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from cot_stereo_ros import infer_bag, make_drive, train_from_bag
 from cot_stereo_ros.codec import encode_image
@@ -95,6 +96,35 @@ def test_a_run_far_shorter_than_its_budget_says_so(tiny_bag, trained, capsys, tm
     rc, text, err = run_cli(capsys, train_from_bag.cli, argv)
     assert rc == 0, err
     assert "of the 10.0 min budget" in text + err and "would fill the budget" in text + err
+
+
+def test_a_calibration_that_planned_too_few_steps_is_corrected_by_the_run(tiny_bag, trained, capsys, tmp_path,
+                                                                          monkeypatch):
+    """The calibration planned 8 steps; the run's own steps (1 s each on a stand-in clock) fit 18
+    in the 20 s budget: it re-plans at step 4, says so, and runs them."""
+    import types
+
+    from cot_stereo_ros.adaptation import offline
+    from cot_stereo_ros.training import trainer
+
+    class Clock:
+        t = 0.0
+
+        def monotonic(self):
+            Clock.t += 0.5  # two readings per step
+            return Clock.t
+
+    monkeypatch.setattr(offline, "plan_steps", lambda *a, **k: (8, 2.5))
+    monkeypatch.setattr(trainer, "time", types.SimpleNamespace(monotonic=Clock().monotonic))
+    argv = [str(tiny_bag), "--out", str(tmp_path / "replan"), "--cache", str(trained.parent / "cache"), *FAST]
+    argv[argv.index("--steps") + 1] = "auto"
+    argv += ["--time-budget", "20", "--set", "report.eval_pairs=1"]
+    rc, text, err = run_cli(capsys, train_from_bag.cli, argv)
+    assert rc == 0, err
+    said = text + err
+    assert "re-planned at step 4" in said and "steps instead of 8 fill the budget" in said, said
+    state = torch.load(tmp_path / "replan" / "train" / "state.pt", map_location="cpu", weights_only=False)
+    assert state["replanned"] and state["step"] == state["total_steps"] > 8
 
 
 def test_infer_bag_adds_disparity_and_occlusion(trained, tiny_bag, tmp_path, capsys):

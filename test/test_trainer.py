@@ -284,3 +284,61 @@ def test_the_zoom_is_in_the_provenance_of_a_run_that_used_it(tmp_path):
     trainer.train(tiny_cfg("coteach.mode=supervised", "schedule.steps=1"), LayeredPairs(4, seed=0), None,
                   out_dir=tmp_path / "plain")
     assert "zoom" not in load_checkpoint(tmp_path / "plain" / "network_a.pt")[1]["provenance"]["recipe"]
+
+
+class _Clock:
+    """A stand-in for the trainer's ``time`` module: every reading is ``tick`` seconds after the last."""
+
+    def __init__(self, tick: float) -> None:
+        self.t, self.tick = 0.0, tick
+
+    def monotonic(self) -> float:
+        self.t += self.tick
+        return self.t
+
+
+def test_replanned_steps_fit_the_time_left_at_the_measured_speed():
+    from cot_stereo_ros.training.schedule import ScheduleError, replanned_steps
+
+    # the first (warm-up) step is left out; the median of the rest is 2 s: 0.95 * 100 / 2 = 47 more
+    assert replanned_steps(10, 500, [9.0, 2.0, 2.1, 1.9, 30.0, 1.8], 100.0, 0.25) == 57
+    assert replanned_steps(10, 60, [9.0, 2.0, 2.0], 100.0, 0.25) is None  # within 25 % of the plan
+    assert replanned_steps(10, 20, [1.0, 0.1, 0.1], 100.0, 0.25, max_steps=300) == 300  # the cap
+    assert replanned_steps(10, 500, [1.0, 5.0], -3.0, 0.25) == 11  # out of time: never below step + 1
+    assert replanned_steps(0, 500, [2.0], 100.0, 0.0) == 47  # one step: it is the measurement
+    with pytest.raises(ScheduleError, match="at least one step"):
+        replanned_steps(3, 10, [], 100.0, 0.25)
+    with pytest.raises(ScheduleError, match="tolerance"):
+        replanned_steps(3, 10, [1.0], 100.0, -1)
+
+
+@pytest.mark.slow
+def test_a_run_planned_too_long_replans_to_its_time_budget_and_resumes_so(tmp_path, monkeypatch):
+    """1,000 steps planned, 1 s per step measured, 30 s of budget: the run re-plans at step 4 and
+    ends its (shorter) schedule, the lr decayed to its end, instead of being cut by the clock."""
+    import types
+
+    monkeypatch.setattr(trainer, "time", types.SimpleNamespace(monotonic=_Clock(0.5).monotonic))  # 2 readings a step
+    ds = LayeredPairs(16)
+    plan = ["schedule.steps=1000", "schedule.threshold_unit=step", "budget.time_s=30", "budget.replan_at=4",
+            "optim.lr_final_ratio=0.1"]
+    part = trainer.train(tiny_cfg(*plan, "budget.steps=8"), ds, out_dir=tmp_path)
+    assert part.step == 8 and 10 < part.total_steps < 40 and not part.interrupted
+    row = next(h for h in part.history if "replanned_to" in h)
+    assert row["step"] == 4 and row["replanned_from"] == 1000 and row["replanned_to"] == part.total_steps
+    assert row["measured_step_s"] == pytest.approx(1.0)
+    # resumed with the original plan: the saved (re-planned) length holds, and it is not re-planned again
+    rest = trainer.train(tiny_cfg(*plan), ds, out_dir=tmp_path, resume=True)
+    assert rest.step == rest.total_steps == part.total_steps and not rest.interrupted
+    assert sum("replanned_to" in h for h in rest.history) == 1
+    last = next(h for h in reversed(rest.history) if "lr" in h)
+    assert last["lr"] == pytest.approx(1e-3 * 0.1 ** ((rest.total_steps - 1) / rest.total_steps))
+
+
+def test_a_run_on_plan_is_not_replanned(tmp_path, monkeypatch):
+    import types
+
+    monkeypatch.setattr(trainer, "time", types.SimpleNamespace(monotonic=_Clock(0.5).monotonic))
+    cfg = tiny_cfg("schedule.steps=6", "budget.time_s=7", "budget.replan_at=2")  # 6 steps of 1 s fit 7 s
+    result = trainer.train(cfg, LayeredPairs(8), out_dir=tmp_path)
+    assert result.step == result.total_steps == 6 and not any("replanned_to" in h for h in result.history)

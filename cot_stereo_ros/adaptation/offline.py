@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 
 CALIBRATION_STEPS = 5  # the budget planner's timed steps: the first is a warm-up, the median of the rest decides
 UNDER_BUDGET = 0.5  # a run that finished in less than this share of its budget is reported (the calibration erred)
+REPLAN_AT = 30  # with steps: auto, the run re-plans its length at this step (or half its plan) by its own speed
 
 
 class AdaptError(ValueError):
@@ -379,6 +380,8 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
     steps, per_step = (resumed, None) if resumed else plan_steps(cfg, tcfg, train_set, init, out, budget)
     tcfg["schedule"]["steps"] = steps
     tcfg["budget"]["time_s"] = budget
+    if per_step:  # planned by the calibration: checked against the run's own steps once they are timed
+        tcfg["budget"].update(replan_at=max(2, min(REPLAN_AT, steps // 2)), max_steps=int(cfg["max_steps"]))
     crop = tcfg["data"]["crop"]
     log.info(f"training: {steps} steps of {batch} pairs{f' (crop {crop[0]}x{crop[1]})' if crop else ''}, "
              f"{tcfg['model']['name']} backbone, at most {fmt_time(budget) if budget else 'unlimited time'} (--time-budget)")
@@ -390,6 +393,11 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
             raise AdaptError(f"cannot resume the run in {out / 'train'}: {exc} (--restart to start over)") from None
         raise
     t_train = time.monotonic() - t1
+    replans = [h for h in result.history if "replanned_to" in h]
+    for h in replans:
+        log.info(f"re-planned at step {h['step']}: the run's steps take {h['measured_step_s']:.2f} s (the calibration: "
+                 f"{per_step:.2f} s), so {h['replanned_to']} steps instead of {h['replanned_from']} fill the budget")
+    steps = result.total_steps
     if per_step and budget and steps < int(cfg["max_steps"]) and t_train < UNDER_BUDGET * budget:
         log.warning(f"note: training took {fmt_time(t_train)} of the {fmt_time(budget)} budget: the calibration "
                     f"measured {per_step:.2f} s per step, the run {t_train / steps:.2f} s (a busy machine during "

@@ -45,7 +45,7 @@ from ..fileio import atomic_write, remove_stale_temporaries
 from . import augment as aug
 from .coteach import CoTeachConfig, coteach_step
 from .camera import CameraConfig, apply_camera
-from .schedule import learning_rate, occlusion_threshold
+from .schedule import learning_rate, occlusion_threshold, replanned_steps
 from .zoom import ZoomError, check_zoom, draw_zoom, zoom_sample
 
 STATE_FORMAT = "cot_stereo_ros.train_state"
@@ -256,8 +256,12 @@ def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [prefix[:-1]]
 
 
-def _resumed_config(saved: Mapping[str, Any], given: Mapping[str, Any]) -> dict[str, Any]:
-    """The saved run's config with the ``RESUME_MUTABLE`` entries of ``given``; other changes are an error."""
+def _resumed_config(saved: Mapping[str, Any], given: Mapping[str, Any], replanned: bool = False) -> dict[str, Any]:
+    """The saved run's config with the ``RESUME_MUTABLE`` entries of ``given``; other changes are an error.
+    A run that re-planned its length (``budget.replan_at``) keeps the saved ``schedule.steps``."""
+    if replanned:
+        given = copy.deepcopy(dict(given))
+        given["schedule"] = {**given["schedule"], "steps": saved["schedule"]["steps"]}
     changed = [k for k in _differences(saved, given)
                if not any(k == m or k.startswith(m + ".") for m in RESUME_MUTABLE)]
     if changed:
@@ -366,7 +370,7 @@ def train(
     out_dir = Path(out_dir)
     remove_stale_temporaries(out_dir)  # left by a run killed mid-write (kill -9)
     state = load_state(out_dir / "state.pt") if resume else None
-    cfg = copy.deepcopy(dict(_resumed_config(state["config"], cfg) if state else cfg))
+    cfg = copy.deepcopy(dict(_resumed_config(state["config"], cfg, bool(state.get("replanned"))) if state else cfg))
     _check_config(cfg)
     device = _device(str(cfg.get("device", "auto")))
     with _distributed(device) as (rank, world), _StopFlag() as stop:
@@ -376,6 +380,8 @@ def train(
             for batch in run.batches():
                 logs = run.step(batch)
                 run.log(logs)
+                if run.replan_due():
+                    run.replan()
                 if run.checkpoint_due():
                     run.save()
                 if _agree_stop(stop.set or run.out_of_time(), world, device):
@@ -427,6 +433,8 @@ class _Run:
                             desc=self.ct.mode)
         self.last_val: dict[str, float] | None = None
         self.rate: float | None = None
+        self.step_seconds: list[float] = []  # this invocation's steps, for the re-planning
+        self.replanned = bool(state.get("replanned")) if state else False
         self.interrupted = False
         self.t0 = self.t_last = time.monotonic()
 
@@ -478,8 +486,19 @@ class _Run:
         return learning_rate(s, self.total, float(o["lr"]), float(o["lr_final_ratio"]))
 
     # --- the loop's steps
-    def batches(self) -> DataLoader:
-        """This rank's batches from the current step to the step budget."""
+    def batches(self) -> Iterator[dict[str, torch.Tensor]]:
+        """This rank's batches from the current step to the step budget (a new loader when
+        :meth:`replan` changes the budget: the sampler and the schedules follow the run's length)."""
+        while self.step_no < self.budget_steps:
+            planned = self.budget_steps
+            for batch in self._loader():
+                yield batch
+                if self.budget_steps != planned:
+                    break
+            else:
+                return
+
+    def _loader(self) -> DataLoader:
         d = self.cfg["data"]
         crop = tuple(int(c) for c in d["crop"]) if d["crop"] is not None else None
         workers = int(d["workers"])
@@ -516,6 +535,7 @@ class _Run:
         """The step's timing, a metrics row every ``log.every`` steps, validation every ``log.val_every``."""
         now = time.monotonic()
         step_s = now - self.t_last  # this step, data wait included
+        self.step_seconds.append(step_s)
         inst = self.batch * self.world / max(step_s, 1e-9)
         self.rate = inst if self.rate is None else 0.9 * self.rate + 0.1 * inst
         self.t_last = now
@@ -548,6 +568,36 @@ class _Run:
     def checkpoint_due(self) -> bool:
         return self.step_no % int(self.cfg["checkpoint"]["every"]) == 0 and self.step_no < self.budget_steps
 
+    def replan_due(self) -> bool:
+        """At step ``budget.replan_at`` of a fresh run with a time budget (once)."""
+        at = self.cfg["budget"].get("replan_at")
+        return (bool(at) and self.step_no == int(at) and len(self.step_seconds) == self.step_no
+                and math.isfinite(self.time_budget) and not self.replanned)
+
+    def replan(self) -> None:
+        """Re-plan the run's length to fill the time budget at the speed its own steps have run
+        (:func:`.schedule.replanned_steps`; rank 0 decides for all): a plan from a calibration
+        measured on a busy machine would otherwise end far short of the budget, or be cut by it."""
+        b = self.cfg["budget"]
+        new = replanned_steps(self.step_no, self.total, self.step_seconds, self.time_budget - (time.monotonic() - self.t0),
+                              float(b.get("replan_tolerance") or 0.0), b.get("max_steps"))
+        if self.world > 1:
+            value = torch.tensor([float(new or 0)], device=self.device)
+            dist.broadcast(value, 0)
+            new = int(value.item()) or None
+        self.replanned = True
+        if new is None:
+            return
+        row = {"step": self.step_no, "replanned_from": self.total, "replanned_to": new,
+               "measured_step_s": float(np.median(self.step_seconds[1:] or self.step_seconds))}
+        self.history.append(row)
+        self.total = new
+        self.cfg["schedule"]["steps"] = new
+        self.budget_steps = min(new, int(b["steps"])) if b.get("steps") else new
+        if self.bar is not None:
+            self.bar.total = self.budget_steps
+            self.bar.refresh()
+
     def out_of_time(self) -> bool:
         return time.monotonic() - self.t0 > self.time_budget
 
@@ -564,6 +614,7 @@ class _Run:
             "prior": self.prior.state_dict() if self.prior is not None else None,
             "start_net": self.start_net,
             "history": self.history, "elapsed": self.elapsed0 + time.monotonic() - self.t0,
+            "replanned": self.replanned,
         })
         _save_network_a(self.out_dir / "network_a.pt", self.saved[0], self.cfg, self.train_set, step, extra)
 
