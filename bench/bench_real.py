@@ -19,7 +19,8 @@ StereoBM's confident matches where SGBM is not confident: ``fuse_sgbm`` and ``fu
 ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has it, else
 fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8, StereoBM's
 confident matches fused),
-``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``realtime_bm@S``
+``node@S`` and ``network@S`` (those two with the network at inference scale S, e.g. 1.5:
+upsampled views), ``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``realtime_bm@S``
 (the same with StereoBM's confident matches fused), ``balanced_nobm`` (balanced without its
 StereoBM fusion), ``int8`` (the
 left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``; not in the default set:
@@ -114,6 +115,10 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None],
                                    fuse_bm=True)
             elif cfg == "balanced_nobm":  # the same without the StereoBM fusion (the profile before it)
                 eng = StereoEngine(ckpt, fill_inconsistent=True, scale=0.8, precision=fastest_precision("cpu")[0])
+            elif cfg.startswith("node@"):  # the node's defaults with the network at another scale
+                eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, scale=float(cfg[5:]), **fusion)
+            elif cfg.startswith("network@"):
+                eng = StereoEngine(ckpt, occlusion="none", scale=float(cfg[8:]))
             elif cfg.startswith(("realtime@", "realtime_bm@")):  # profile realtime at a fixed scale (what it
                 eng = StereoEngine(ckpt, occlusion="none", scale=float(cfg.split("@", 1)[1]),  # measured on a CPU)
                                    precision=fastest_precision("cpu")[0], fuse_bm=cfg.startswith("realtime_bm@"))
@@ -204,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     groups = [g for g in args.groups.split(",") if g]
     configs = [c for c in args.configs.split(",") if c]
     bad = [g for g in groups if g not in GROUPS] + [c for c in configs if c not in CONFIGS
-                                                    and not re.fullmatch(r"realtime(_bm)?@(0\.\d+|1(\.0)?)", c)]
+                                                    and not re.fullmatch(r"realtime(_bm)?@(0\.\d+|1(\.0)?)", c)
+                                                    and not re.fullmatch(r"(node|network)@\d+(\.\d+)?", c)]
     if bad:
         p.error(f"unknown group/config {bad} (groups: {GROUPS}, configs: {CONFIGS})")
     checkpoints: dict[str, str | None] = {}

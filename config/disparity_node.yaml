@@ -11,7 +11,7 @@ disparity_node:
     onnx_path: ""             # onnxruntime: an exported .onnx; "" = export on first use per image size
     device: cpu               # cpu | cuda | cuda:N | auto
     threads: 0                # CPU threads for inference; 0 = library default
-    scale: 1.0                # inference scale in [0.1, 1]; disparity is returned at input resolution
+    scale: 1.0                # inference scale in [0.1, 2] (above 1: upsampled); disparity is returned at input resolution
     precision: auto           # auto (fp16 on CUDA, fp32 on CPU) | fp32 | bf16 (CPUs with AVX512-BF16/AMX: faster) | fp16
     fill_inconsistent: true   # left-right check + background fill of failing pixels (costs the right-view pass)
     lr_blend: 0.5             # fill_inconsistent: right view's weight where the views agree (0 = left alone)

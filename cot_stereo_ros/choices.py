@@ -10,3 +10,4 @@ PRECISIONS = ("auto", "fp32", "bf16", "fp16", "int8")  # int8: ONNX Runtime stat
 OCCLUSION_METHODS = ("range", "lrcheck", "union")  # how occlusion is estimated (cot_stereo_ros.occlusion)
 OCCLUSION = (*OCCLUSION_METHODS, "none")  # the engine's and the node's option: a method, or no occlusion
 FILL_ORDERS = ("after", "before")  # the left-right fill relative to the classical matchers' fusion (engine)
+MAX_SCALE = 2.0  # largest inference scale: above 1 the views are upsampled (bicubic) and the range widened

@@ -17,8 +17,10 @@ folder (a few seconds, once per size).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import threading
@@ -31,7 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .choices import BACKENDS, FILL_ORDERS, OCCLUSION, PRECISIONS
+from .choices import BACKENDS, FILL_ORDERS, MAX_SCALE, OCCLUSION, PRECISIONS
 from .metrics import kitti_fill
 from .models import StereoModel
 from .occlusion import estimate_occlusion, fuse_left_right, split_two_view, two_view_batch
@@ -195,8 +197,12 @@ class StereoEngine:
     On a shared, overloaded CPU set ``OMP_WAIT_POLICY=PASSIVE`` before starting Python: idle
     worker threads then sleep instead of spinning (measured 5-10x faster there; see
     docs/EXPERIMENTS.md), for torch's OpenMP and, by this engine, for ONNX Runtime too.
-    ``scale`` in (0, 1]: run on images resized by ``scale`` (disparity values are multiplied by the
-    width ratio and the maps resized back). ``occlusion``: "range" | "lrcheck" | "union" | "none".
+    ``scale`` in (0, 2]: run on images resized by ``scale`` (disparity values are multiplied by the
+    width ratio and the maps resized back). Above 1 the views are upsampled (bicubic) and the
+    network matches over ``scale`` times its range, so that it still covers ``max_disp`` px of the
+    original image (torch backend, a backbone whose aggregation is shared by all levels: ``fast``);
+    it helps on small, sharp images (Middlebury at quarter size: docs/EXPERIMENTS.md, "upsampled
+    inference") and costs ``scale**2`` the network's time. ``occlusion``: "range" | "lrcheck" | "union" | "none".
     ``fill_inconsistent``: replace the disparity of pixels that fail the left-right check by their
     background row neighbour (needs the right-view pass on every call; see docs/EXPERIMENTS.md).
     ``lr_blend`` in [0, 1] (with ``fill_inconsistent``): where the check passes, the disparity is
@@ -234,8 +240,10 @@ class StereoEngine:
             raise ValueError(f"unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
         if occlusion not in OCCLUSION:
             raise ValueError(f"unknown occlusion method {occlusion!r} (known: {', '.join(OCCLUSION)})")
-        if not (isinstance(scale, (int, float)) and 0.0 < float(scale) <= 1.0):
-            raise ValueError(f"scale must be in (0, 1], got {scale!r}")
+        if isinstance(scale, bool) or not (isinstance(scale, (int, float)) and 0.0 < float(scale) <= MAX_SCALE):
+            raise ValueError(f"scale must be in (0, {MAX_SCALE:g}], got {scale!r}")
+        if float(scale) > 1.0 and backend != "torch":
+            raise ValueError(f"scale above 1 (upsampled inference) runs on the torch backend only, not {backend}")
         if threads is not None and (not isinstance(threads, int) or threads < 0):
             raise ValueError(f"threads must be a non-negative integer or None, got {threads!r}")
         if not isinstance(fill_inconsistent, bool):
@@ -305,6 +313,8 @@ class StereoEngine:
                                      "(python -m cot_stereo_ros.quantize) and pass onnx_path")
             self._onnx = (_OnnxRunner(self.model, onnx_path, self.threads, int8_from)
                           if backend == "onnxruntime" else None)
+            with self._matched_range():  # a backbone that cannot widen its range says so now
+                pass
         self._lock = threading.Lock()  # one inference at a time (torch threads are process-wide)
         self._segment_pool: ThreadPoolExecutor | None = None
 
@@ -334,8 +344,9 @@ class StereoEngine:
             fuse += f", the fill {self.fill_order} the fusion"
         if self.plane_completion:
             fuse += ", then the planes of image segments"
+        up = " (upsampled, matching over its range x scale)" if self.scale > 1.0 else ""
         return (f"{self.model_name} (max_disp {self.max_disp}{params}{steps}) "
-                f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}; "
+                f"from {src}; backend {self.backend} on {self.device}{amp}{threads}; scale {self.scale:g}{up}; "
                 f"occlusion {self.occlusion}{fill}{fuse}")
 
     @property
@@ -369,6 +380,13 @@ class StereoEngine:
             self.model.load_state_dict(state_dict, strict=True)
 
     # -- inference -------------------------------------------------------------------------------
+    def _matched_range(self) -> contextlib.AbstractContextManager:
+        """Above scale 1 the network matches over ``scale`` times its range (the original image's
+        ``max_disp`` px); at or below 1 over its own."""
+        if self.scale <= 1.0 or self.model is None:
+            return contextlib.nullcontext()
+        return self.model.disparity_range(8 * math.ceil(self.max_disp * self.scale / 8))
+
     def _run(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         if self._onnx is not None:
             return self._onnx(left, right, self._info["size_divisor"])
@@ -412,7 +430,7 @@ class StereoEngine:
         segmenting = None
         if self.plane_completion:  # the left images' segments, meanwhile (single-threaded)
             segmenting = self._segmenter().submit(lambda: [segments(im, self.planes) for im in full[0]])
-        with self._lock, torch.inference_mode():
+        with self._lock, torch.inference_mode(), self._matched_range():
             occ = None
             if two_views:  # right view = flip(net(flip(R), flip(L))), batched with the left pass
                 d_left, d_right, _ = split_two_view(self._run(*two_view_batch(lt, rt)).float().cpu(), n)
@@ -496,11 +514,13 @@ def shipped_fill_order() -> str:
 
 def scale_images(batch: np.ndarray, scale: float) -> np.ndarray:
     """NxHxWx3 uint8 images as the network sees them at inference ``scale``: area-averaged to
-    ``round(H * scale)`` x ``round(W * scale)`` (OpenCV: 3-5x cheaper than torch's antialias)."""
-    if scale >= 1.0:
+    ``round(H * scale)`` x ``round(W * scale)`` (OpenCV: 3-5x cheaper than torch's antialias),
+    bicubic above 1."""
+    if scale == 1.0:
         return batch
     n, h, w = batch.shape[:3]
-    return _resize_batch(batch, max(1, round(w * scale)), max(1, round(h * scale)), cv2.INTER_AREA)
+    return _resize_batch(batch, max(1, round(w * scale)), max(1, round(h * scale)),
+                         cv2.INTER_AREA if scale < 1.0 else cv2.INTER_CUBIC)
 
 
 def _resize_batch(a: np.ndarray, width: int, height: int, interpolation: int) -> np.ndarray:

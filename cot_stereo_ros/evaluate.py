@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from cot_stereo_ros.baselines import BASELINES
-from cot_stereo_ros.choices import PRECISIONS
+from cot_stereo_ros.choices import MAX_SCALE, PRECISIONS
 from cot_stereo_ros.cli_common import add_fusion_flags, fusion_options, run_cli
 from cot_stereo_ros.datasets.readers import StereoPair, open_folder
 from cot_stereo_ros.fileio import atomic_write
@@ -69,7 +69,8 @@ def _parser() -> argparse.ArgumentParser:
                         "--precision, --fill-inconsistent, --fuse-sgbm and --fuse-bm given explicitly override it (default: the "
                         "network alone)")
     p.add_argument("--scale", type=float, default=None,
-                   help="run the network on images resized by this factor in (0, 1] (disparity scored at full size; "
+                   help="run the network on images resized by this factor in (0, 2] (above 1: upsampled; disparity "
+                        "scored at full size; "
                         "default 1, or the profile's)")
     p.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="the network's arithmetic (StereoEngine precision; bf16 needs AVX512-BF16/AMX or CUDA; "
@@ -226,8 +227,8 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
         raise EvaluateError(f"unknown method(s) {', '.join(unknown) or '(none given)'} (known: {', '.join(METHODS)})")
     if max_pairs is not None and max_pairs < 1:
         raise EvaluateError(f"--max-pairs must be >= 1, got {max_pairs}")
-    if scale != "auto" and not 0.0 < scale <= 1.0:
-        raise EvaluateError(f"--scale must be in (0, 1], got {scale}")
+    if scale != "auto" and not 0.0 < scale <= MAX_SCALE:
+        raise EvaluateError(f"--scale must be in (0, {MAX_SCALE:g}], got {scale}")
     reader = open_folder(dataset, layout)
     if not reader.has_ground_truth:
         raise EvaluateError(f"{dataset}: {reader.layout} folder has no ground-truth disparity to score against")

@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "--precision, --[no-]fill-inconsistent, --[no-]fuse-sgbm and --[no-]fuse-bm given explicitly override it "
                         "(default: accurate)")
     p.add_argument("--scale", type=float, default=None,
-                   help="run the network on images resized by this factor in (0, 1] (default 1, or the profile's)")
+                   help="run the network on images resized by this factor in (0, 2] (above 1: upsampled; default 1, "
+                        "or the profile's)")
     p.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="the network's arithmetic (bf16 needs AVX512-BF16/AMX or CUDA; int8 the onnxruntime "
                         "backend; see README; default auto, or the profile's)")

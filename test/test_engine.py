@@ -1,6 +1,8 @@
 """StereoEngine: numpy in/out, scale, occlusion, ONNX Runtime parity, input validation."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -127,6 +129,24 @@ def test_scale_resizes_and_scales_disparity_values():
     assert engine.max_disp == 32 and engine.model_name == "const"
 
 
+def test_upsampled_inference_is_the_network_on_bicubic_views_over_a_widened_range(fast_model):
+    """scale 1.5: the views upsampled (bicubic), the network matching over 1.5x its range (so the
+    original image's max_disp px), its disparity resized back and divided by 1.5."""
+    import cv2
+
+    left, right = _pair(40, 72)
+    engine = StereoEngine(fast_model, scale=1.5, occlusion="none", threads=1)
+    out = engine.infer(left, right).disparity
+    up = [cv2.resize(im, (108, 60), interpolation=cv2.INTER_CUBIC) for im in (left, right)]
+    t = [torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255 for im in up]
+    with torch.inference_mode(), fast_model.disparity_range(8 * math.ceil(fast_model.max_disp * 1.5 / 8)):
+        d = fast_model(*t)[0, 0].numpy()
+    want = cv2.resize(d, (72, 40), interpolation=cv2.INTER_LINEAR) / 1.5
+    assert out.shape == (40, 72) and np.allclose(out, want, atol=1e-3)
+    assert fast_model.match_levels == fast_model.levels  # the range is back to the trained one after the call
+    assert "upsampled" in engine.describe()
+
+
 def test_checkpoint_path_and_describe(tmp_path, fast_model):
     path = save_checkpoint(tmp_path / "m.pt", fast_model, provenance={"steps": 7})
     engine = StereoEngine(str(path), threads=1)
@@ -190,8 +210,12 @@ def test_bad_engine_arguments(tmp_path):
         StereoEngine(_Const(), backend="tensorrt")
     with pytest.raises(ValueError, match="unknown occlusion"):
         StereoEngine(_Const(), occlusion="magic")
-    with pytest.raises(ValueError, match="scale"):
+    with pytest.raises(ValueError, match=r"scale must be in \(0, 2\]"):
+        StereoEngine(_Const(), scale=2.5)
+    with pytest.raises(ValueError, match="trained range"):  # upsampled inference needs a range that widens
         StereoEngine(_Const(), scale=1.5)
+    with pytest.raises(ValueError, match="torch backend only"):
+        StereoEngine(_Const(), scale=1.5, backend="onnxruntime")
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="CUDA is not available"):
             StereoEngine(_Const(), device="cuda")

@@ -117,8 +117,10 @@ def test_scale_runs_the_network_smaller_and_scores_at_full_size(folder, tmp_path
     assert half["scale"] == 0.5 and full["scale"] == 1.0
     assert half["methods"]["model"]["n_all"] == full["methods"]["model"]["n_all"]  # scored on the same pixels
     assert half["methods"]["model"]["epe_all"] != full["methods"]["model"]["epe_all"]
-    with pytest.raises(ValueError, match="--scale must be in"):
-        evaluate(folder, ["model"], checkpoint=ckpt, scale=1.5, log=lambda s: None)
+    up = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, scale=1.5)  # upsampled
+    assert up["scale"] == 1.5 and up["methods"]["model"]["n_all"] == full["methods"]["model"]["n_all"]
+    with pytest.raises(ValueError, match=r"--scale must be in \(0, 2\]"):
+        evaluate(folder, ["model"], checkpoint=ckpt, scale=2.5, log=lambda s: None)
 
 
 def test_fill_and_blend_are_recorded_and_a_bad_blend_is_one_clear_error(folder, tmp_path):

@@ -402,3 +402,36 @@ def test_soup_refuses_other_architectures_and_bad_weights(tmp_path, capsys):
     assert main([str(tmp_path / "x.pt"), str(pa), str(tmp_path / "missing.pt")]) == 2
     assert "missing.pt: no such checkpoint file" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_fast_matches_over_a_wider_range_without_new_weights():
+    """``disparity_range``: the same weights over more levels (the upsampled inference's range);
+    at its own range the output is unchanged to the bit, and the range is restored on exit."""
+    torch.manual_seed(0)
+    net = small("fast", max_disp=32).eval()
+    l, r = pair(h=32, w=96)
+    with torch.no_grad():
+        base = net(l, r)
+        with net.disparity_range(32):
+            same = net(l, r)
+        with net.disparity_range(64):
+            assert net.match_levels == 8
+            wide = net(l, r)
+    assert torch.equal(base, same) and net.match_levels == net.levels == 4
+    assert wide.shape == base.shape and torch.isfinite(wide).all() and not torch.equal(wide, base)
+    with pytest.raises(RuntimeError):
+        with net.disparity_range(48):
+            raise RuntimeError("inside")
+    assert net.match_levels == 4
+    for bad in (30, 8, 64.0, True):
+        with pytest.raises(ValueError, match="multiple of 8"):
+            with net.disparity_range(bad):
+                pass
+    vctx = small("fast", max_disp=32, volume_context_channels=8).eval()
+    with pytest.raises(ValueError, match="volume-aware context"):
+        with vctx.disparity_range(64):
+            pass
+    lea = small("leastereo")
+    with pytest.raises(ValueError, match="trained range"):
+        with lea.disparity_range(2 * lea.max_disp):
+            pass

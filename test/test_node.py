@@ -277,7 +277,7 @@ def test_invalid_parameters_rejected_with_reason(harness):
 
 @pytest.mark.parametrize("name,value,words", [("backend", "tensorrt", "backend must be one of"),
                                               ("device", "gpu", "device must be cpu, cuda"),
-                                              ("scale", 1.5, "scale"),
+                                              ("scale", 2.5, "scale"),
                                               ("precision", "int4", "precision must be one of")])
 def test_bad_startup_parameter_is_one_clear_error(ros_context, name, value, words):
     with pytest.raises(NodeConfigError, match=words):

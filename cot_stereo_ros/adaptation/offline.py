@@ -377,9 +377,10 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
         train_set = proxy_dataset(train_set, tcfg, init, progress)
     budget = float(cfg["time_budget_s"]) if cfg.get("time_budget_s") else None
     resumed = interrupted_run(out / "train", resume, restart)
+    t_plan = time.monotonic()
     steps, per_step = (resumed, None) if resumed else plan_steps(cfg, tcfg, train_set, init, out, budget)
     tcfg["schedule"]["steps"] = steps
-    tcfg["budget"]["time_s"] = budget
+    tcfg["budget"]["time_s"] = max(budget - (time.monotonic() - t_plan), 1.0) if budget else None  # calibration included
     if per_step:  # planned by the calibration: checked against the run's own steps once they are timed
         tcfg["budget"].update(replan_at=max(2, min(REPLAN_AT, steps // 2)), max_steps=int(cfg["max_steps"]))
     crop = tcfg["data"]["crop"]

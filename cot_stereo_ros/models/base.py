@@ -5,7 +5,8 @@ normalised pair. Callers (engine, trainer, tests) only ever call ``model(left, r
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from contextlib import contextmanager
+from typing import Any, Iterator, Sequence
 
 import torch
 import torch.nn as nn
@@ -110,6 +111,15 @@ class StereoModel(nn.Module):
         """``x``: normalised, padded [left; right] batch (2Bx3xHxW). Default: split, call predict."""
         left, right = x.chunk(2, 0)
         return self.predict(left, right, all_stages=all_stages)
+
+    @contextmanager
+    def disparity_range(self, max_disp: int) -> Iterator[None]:
+        """Match over ``max_disp`` px inside the block. A backbone whose range is built into its
+        weights (this default) accepts only its own; level-shared ones (``fast``) widen."""
+        if max_disp != self.max_disp:
+            raise ValueError(f"the {self.name} backbone matches over its trained range ({self.max_disp} px) only, "
+                             f"not {max_disp}")
+        yield
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)

@@ -48,7 +48,8 @@ final estimates at full resolution for multi-scale losses.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from contextlib import contextmanager
+from typing import Iterator, Sequence
 
 import torch
 import torch.nn as nn
@@ -113,7 +114,8 @@ class FastStereo(StereoModel):
             raise ValueError(f"channels[1]={c8} must be divisible by groups={g}")
         rc, self.radius = refine_channels, int(refine_radius)
         k = 2 * self.radius + 1
-        self.levels = max_disp // 8
+        self.levels = max_disp // 8  # the trained range: the estimate's normalisation for the later stages
+        self.match_levels = self.levels  # the range matched over (wider inside ``disparity_range``)
         # 1. features
         self.patch = nn.Conv2d(3, c4, 4, 4)
         self.f4 = conv_act(c4, c4)
@@ -189,12 +191,30 @@ class FastStereo(StereoModel):
             up = F.interpolate(up * (4 // f), scale_factor=4 // f, mode="bilinear", align_corners=False)
         return up
 
+    @contextmanager
+    def disparity_range(self, max_disp: int) -> Iterator[None]:
+        """Match over ``max_disp`` px (a multiple of 8) inside the block: the aggregation is shared by
+        all levels, so more of them need no new weights (the engine's upsampled inference, scale > 1,
+        keeps the range of the original image so). The estimate the later stages see stays
+        normalised by the trained range. Not with the volume-aware context stage (it has a weight
+        per level)."""
+        if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp % 8 or max_disp < 16:
+            raise ValueError(f"max_disp must be a multiple of 8 and >= 16, got {max_disp!r}")
+        if self.volume_context and max_disp != self.max_disp:
+            raise ValueError("the volume-aware context stage has a weight per disparity level: its range is fixed "
+                             f"at {self.max_disp} px")
+        before, self.match_levels = self.match_levels, max_disp // 8
+        try:
+            yield
+        finally:
+            self.match_levels = before
+
     def predict(self, left: torch.Tensor, right: torch.Tensor,
                 all_stages: bool = False) -> torch.Tensor | list[torch.Tensor]:
         return self.predict_pair(torch.cat((left, right), 0), all_stages)
 
     def predict_pair(self, x: torch.Tensor, all_stages: bool = False) -> torch.Tensor | list[torch.Tensor]:
-        b, nl = x.shape[0] // 2, self.levels
+        b, nl = x.shape[0] // 2, self.match_levels
         x4 = self._features4(x)
         x8 = self.f8(x4)
         h8, w8 = x8.shape[-2:]
@@ -216,21 +236,21 @@ class FastStereo(StereoModel):
         logits = (vol.mean(1, keepdim=True).float() * self.temp8 + agg.float()).reshape(b, nl, h8, w8)
         if self.context:
             d8, conf = soft_argmin(logits, confidence=True)
-            c = self.act(self.ctx_in(torch.cat((x8[:b].float(), d8 / nl, conf), 1)))
+            c = self.act(self.ctx_in(torch.cat((x8[:b].float(), d8 / self.levels, conf), 1)))
             d8 = d8 + self.ctx_out(self.ctx_blocks(c)).float()
         else:
             d8 = soft_argmin(logits)  # in 1/8 px
         if self.volume_context:
             with exact(logits):
                 probs = torch.softmax(logits.float(), 1)
-            c = self.act(self.vctx_in(torch.cat((x8[:b].float(), d8 / nl, probs), 1)))
+            c = self.act(self.vctx_in(torch.cat((x8[:b].float(), d8 / self.levels, probs), 1)))
             d8 = d8 + self.vctx_out(self.vctx_blocks(c)).float()
         # 1/4: local matching around the upsampled estimate + learned residual
         d4 = F.interpolate(d8, scale_factor=2, mode="bilinear", align_corners=False) * 2
         m4 = _unit(_pointwise(self.match4, x4).float())
         with exact(m4):
             lc = self._local_corr(m4[:b], m4[b:], d4)
-        h = self.act(self.ref_feat(x4[:b]) + self.ref_corr(torch.cat((lc, d4 / (2 * nl)), 1)))
+        h = self.act(self.ref_feat(x4[:b]) + self.ref_corr(torch.cat((lc, d4 / (2 * self.levels)), 1)))
         h = self.ref_blocks(h)
         r = self.ref_out(h).float()
         k = 2 * self.radius + 1

@@ -47,7 +47,7 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from cot_stereo_ros.choices import BACKENDS, OCCLUSION, PRECISIONS
+from cot_stereo_ros.choices import BACKENDS, MAX_SCALE, OCCLUSION, PRECISIONS
 from cot_stereo_ros.codec import CodecError, decode_any
 from cot_stereo_ros.config import ConfigError, config_path, load_yaml
 from cot_stereo_ros.geometry import GeometryError, StereoRig
@@ -85,9 +85,9 @@ PARAMS: dict[str, _Spec] = {
                        "export on first use for each image size", True),
     "device": _Spec("inference device: cpu, cuda, cuda:N or auto (torch backend)", True),
     "threads": _Spec("CPU threads for inference (0 = library default)", True, range=(0, 256)),
-    "scale": _Spec("inference scale: the network sees images resized by this factor; disparity is "
-                   "rescaled to the input resolution, so f and the published disparity stay consistent", True,
-                   range=(0.1, 1.0)),
+    "scale": _Spec("inference scale: the network sees images resized by this factor (above 1: upsampled, for "
+                   "small sharp images, scale^2 the network's time); disparity is rescaled to the input "
+                   "resolution, so f and the published disparity stay consistent", True, range=(0.1, MAX_SCALE)),
     "precision": _Spec("torch backend: auto (fp16 autocast on CUDA, float32 on the CPU), fp32, bf16 (convolutions "
                        "in bfloat16; needs a CPU with AVX512-BF16/AMX or CUDA) or fp16 (CUDA); backend onnxruntime: "
                        "int8 (quantised convolutions, built per image size and cached, or onnx_path)", True,
