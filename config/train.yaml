@@ -95,7 +95,7 @@ budget:
   steps: null           # stop at this global step (null: T_max)
   replan_at: null       # at this step of a fresh run with time_s: re-plan T_max (schedule.steps) to fill
                         # time_s at the speed of the run's own steps so far (null: off; train_from_bag's auto sets it)
-  replan_tolerance: 0.25  # ... unless the new length is within this share of the old
+  replan_tolerance: 0.05  # ... unless the new length is within this share of the old
   max_steps: null       # ... and never above this many steps (null: no cap)
 checkpoint:
   every: 500            # full training state (both networks, optimisers, step) every N steps
