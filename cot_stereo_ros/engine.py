@@ -201,8 +201,9 @@ class StereoEngine:
     width ratio and the maps resized back). Above 1 the views are upsampled (bicubic) and the
     network matches over ``scale`` times its range, so that it still covers ``max_disp`` px of the
     original image (torch backend, a backbone whose aggregation is shared by all levels: ``fast``);
-    it helps on small, sharp images (Middlebury at quarter size: docs/EXPERIMENTS.md, "upsampled
-    inference") and costs ``scale**2`` the network's time. ``occlusion``: "range" | "lrcheck" | "union" | "none".
+    it helps on small images of fine structures (Middlebury at quarter size: docs/EXPERIMENTS.md,
+    "upsampled inference") and costs about ``scale**2`` the network's time (2.4x at 1.5, 640x480).
+    ``occlusion``: "range" | "lrcheck" | "union" | "none".
     ``fill_inconsistent``: replace the disparity of pixels that fail the left-right check by their
     background row neighbour (needs the right-view pass on every call; see docs/EXPERIMENTS.md).
     ``lr_blend`` in [0, 1] (with ``fill_inconsistent``): where the check passes, the disparity is

@@ -86,7 +86,7 @@ PARAMS: dict[str, _Spec] = {
     "device": _Spec("inference device: cpu, cuda, cuda:N or auto (torch backend)", True),
     "threads": _Spec("CPU threads for inference (0 = library default)", True, range=(0, 256)),
     "scale": _Spec("inference scale: the network sees images resized by this factor (above 1: upsampled, for "
-                   "small sharp images, scale^2 the network's time); disparity is rescaled to the input "
+                   "small images of fine structures, scale^2 the network's time); disparity is rescaled to the input "
                    "resolution, so f and the published disparity stay consistent", True, range=(0.1, MAX_SCALE)),
     "precision": _Spec("torch backend: auto (fp16 autocast on CUDA, float32 on the CPU), fp32, bf16 (convolutions "
                        "in bfloat16; needs a CPU with AVX512-BF16/AMX or CUDA) or fp16 (CUDA); backend onnxruntime: "
