@@ -58,9 +58,9 @@ train:                  # overrides of config/train.yaml (schedule.steps / budge
     ema: 0.98           # save the moving average of the weights (damps small-batch noise)
   data:
     batch_size: 2
-    crop: [320, 1024]   # 2.5x the pixels of 256x512 and so 2.5x fewer steps, better on the real protocol at 5 and
-                        # 15 min (KITTI 2012 4.15 -> 4.08 at 15 min; docs/BENCHMARKS.md, "Adaptation on real images");
-                        # cut to the images where they are smaller
+    crop: [256, 512]    # cut to the images where they are smaller; 320x1024 (2.5x fewer steps) was better on the
+                        # driving case (KITTI 2012 4.08 against 4.15 at 15 min) and worse in test-time adaptation on
+                        # ETH3D (3.33 against 3.10 at 5 min): docs/BENCHMARKS.md, "Adaptation on real images"
     workers: 0
   log:
     every: 5
