@@ -235,6 +235,7 @@ def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path 
     ``OUT/calibration``), takes the median time of the steps after the first (warm-up), and fits
     the rest of the budget.
     """
+    from cot_stereo_ros.training.schedule import measured_step_seconds
     from cot_stereo_ros.training.trainer import train
 
     lo, hi = int(cfg["min_steps"]), int(cfg["max_steps"])  # config/train_from_bag.yaml always supplies both
@@ -262,7 +263,7 @@ def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path 
         shutil.rmtree(calib, ignore_errors=True)
     spent = time.monotonic() - t0
     times = [float(h["step_s"]) for h in res.history if "step_s" in h]
-    per_step = float(np.median(times[1:] if len(times) > 1 else times)) if times else spent / CALIBRATION_STEPS
+    per_step = measured_step_seconds(times) if times else spent / CALIBRATION_STEPS
     left = max(budget - spent, 0.0)
     steps = int(min(max(math.floor(0.95 * left / max(per_step, 1e-6)), lo), hi))
     log.info(f"calibration: {per_step:.2f} s per step on this machine ({fmt_time(spent)} for {CALIBRATION_STEPS} "

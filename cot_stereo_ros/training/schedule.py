@@ -42,21 +42,27 @@ def learning_rate(step: int, total_steps: int, lr: float = 1e-4, final_ratio: fl
     return lr * math.exp(math.log(final_ratio) * min(step, total_steps) / total_steps)
 
 
+def measured_step_seconds(step_seconds: list[float]) -> float:
+    """Seconds per step from timed steps: the median of those after the first (a warm-up), or the
+    one step there is."""
+    if not step_seconds:
+        raise ScheduleError("measuring the step time needs the duration of at least one step")
+    return float(statistics.median(step_seconds[1:] if len(step_seconds) > 1 else step_seconds))
+
+
 def replanned_steps(step: int, total_steps: int, step_seconds: list[float], seconds_left: float,
                     tolerance: float, max_steps: int | None = None) -> int | None:
     """The run's new length when the steps run at another speed than its plan assumed, else None.
 
-    ``step_seconds``: the durations of this run's steps so far (the first, a warm-up, is left out
-    when there are others); their median decides how many more fit in 95 % of ``seconds_left``.
+    ``step_seconds``: the durations of this run's steps so far; :func:`measured_step_seconds`
+    of them decides how many more fit in 95 % of ``seconds_left``.
     A new length within ``tolerance`` (a share of ``total_steps``) of the old is not worth the
     schedule's jump (R(T) and the lr are functions of step / total), so None; it is never below
     ``step + 1`` nor above ``max_steps``.
     """
-    if not step_seconds:
-        raise ScheduleError("replanned_steps needs the duration of at least one step")
     if tolerance < 0:
         raise ScheduleError(f"the re-planning tolerance must be >= 0, got {tolerance}")
-    per_step = max(statistics.median(step_seconds[1:] if len(step_seconds) > 1 else step_seconds), 1e-9)
+    per_step = max(measured_step_seconds(step_seconds), 1e-9)
     steps = step + int(0.95 * max(seconds_left, 0.0) / per_step)
     if max_steps is not None:
         steps = min(steps, int(max_steps))

@@ -45,7 +45,7 @@ from ..fileio import atomic_write, remove_stale_temporaries
 from . import augment as aug
 from .coteach import CoTeachConfig, coteach_step
 from .camera import CameraConfig, apply_camera
-from .schedule import learning_rate, occlusion_threshold, replanned_steps
+from .schedule import learning_rate, measured_step_seconds, occlusion_threshold, replanned_steps
 from .zoom import ZoomError, check_zoom, draw_zoom, zoom_sample
 
 STATE_FORMAT = "cot_stereo_ros.train_state"
@@ -451,9 +451,13 @@ class _Run:
         self.total = int(sch["steps"]) if sch.get("steps") else int(sch["epochs"]) * self.spe
         if self.total < 1:
             raise TrainError("schedule: T_max must be at least one step (set schedule.steps or schedule.epochs)")
-        budget = cfg["budget"]
-        self.budget_steps = min(self.total, int(budget["steps"])) if budget.get("steps") else self.total
-        self.time_budget = float(budget["time_s"]) if budget.get("time_s") else math.inf
+        self.budget_steps = self._step_budget()
+        self.time_budget = float(cfg["budget"]["time_s"]) if cfg["budget"].get("time_s") else math.inf
+
+    def _step_budget(self) -> int:
+        """The step the run stops at: T_max, or ``budget.steps`` if that is sooner."""
+        steps = self.cfg["budget"].get("steps")
+        return min(self.total, int(steps)) if steps else self.total
 
     def _set_up_networks(self, init: str | Path | None, state: Mapping[str, Any] | None) -> None:
         """Networks and optimisers, fresh or from the saved state (step, history and elapsed time too)."""
@@ -589,11 +593,11 @@ class _Run:
         if new is None:
             return
         row = {"step": self.step_no, "replanned_from": self.total, "replanned_to": new,
-               "measured_step_s": float(np.median(self.step_seconds[1:] or self.step_seconds))}
+               "measured_step_s": measured_step_seconds(self.step_seconds)}
         self.history.append(row)
         self.total = new
         self.cfg["schedule"]["steps"] = new
-        self.budget_steps = min(new, int(b["steps"])) if b.get("steps") else new
+        self.budget_steps = self._step_budget()
         if self.bar is not None:
             self.bar.total = self.budget_steps
             self.bar.refresh()
