@@ -244,11 +244,17 @@ def _node_harness(ros_context, engine, params):
                    listen=("disparity",))
 
 
-def _published(h, n_before: int, timeout: float = 60.0) -> np.ndarray:
+def _published(h, stamp_ns: int, timeout: float = 60.0) -> np.ndarray:
+    """The disparity published for the pair stamped ``stamp_ns``: a frame streamed before it may
+    still be in the node's hands, and its output comes first."""
     from test_node import _disp, wait_for
 
-    wait_for(lambda: h.count() > n_before, timeout, "a published disparity")
-    return _disp(h.received["disparity"][-1])
+    def found():
+        return next((m for m in reversed(h.received["disparity"])
+                     if m.header.stamp.sec * SEC + m.header.stamp.nanosec == stamp_ns), None)
+
+    wait_for(lambda: found() is not None, timeout, f"the disparity stamped {stamp_ns} ns")
+    return _disp(found())
 
 
 def _pass_d1(h, scenes, stamp0: int) -> tuple[float, list[np.ndarray]]:
@@ -257,9 +263,9 @@ def _pass_d1(h, scenes, stamp0: int) -> tuple[float, list[np.ndarray]]:
 
     d1, maps = [], []
     for i, s in enumerate(scenes):
-        n = h.count()
-        h.publish(stamp0 + i * SEC // 10, s.left, s.right, rig=s.rig)
-        d = _published(h, n)
+        stamp = stamp0 + i * SEC // 10
+        h.publish(stamp, s.left, s.right, rig=s.rig)
+        d = _published(h, stamp)
         maps.append(d)
         d1.append(disparity_metrics(d, s.disp_left, s.valid)["d1_all"])
     return float(np.mean(d1)), maps
@@ -289,16 +295,15 @@ def test_node_adapts_online_and_saves_what_it_serves(ros_context, hazy_scenes, t
             k += 1
             time.sleep(0.2)
         assert not learner.paused_reason, learner.paused_reason
-        after, _ = _pass_d1(h, hazy_scenes, 100 * SEC)
+        after, _ = _pass_d1(h, hazy_scenes, 50 * SEC + (k + 10) * SEC // 10)  # stamps after the stream's
         assert after < before - 1.0, (before, after)
         status = {kv.key: kv.value for d in h.diagnostics for st in d.status for kv in st.values}
         assert "weights version in use" in status and "adaptation share of compute" in status
         path = h.node.stop_learner()  # what shutdown does: stop, then save the weights in use
         assert path == save and save.is_file()
         s = hazy_scenes[0]
-        n = h.count()
-        h.publish(200 * SEC, s.left, s.right, rig=s.rig)
-        last = _published(h, n)
+        h.publish(1000 * SEC, s.left, s.right, rig=s.rig)
+        last = _published(h, 1000 * SEC)
     finally:
         h.close()
     again = StereoEngine(checkpoint=save, occlusion="none").infer(s.left, s.right).disparity
