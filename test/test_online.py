@@ -249,9 +249,10 @@ def _published(h, stamp_ns: int, timeout: float = 60.0) -> np.ndarray:
     still be in the node's hands, and its output comes first."""
     from test_node import _disp, wait_for
 
+    from cot_stereo_ros.sync import stamp_to_ns
+
     def found():
-        return next((m for m in reversed(h.received["disparity"])
-                     if m.header.stamp.sec * SEC + m.header.stamp.nanosec == stamp_ns), None)
+        return next((m for m in reversed(h.received["disparity"]) if stamp_to_ns(m.header.stamp) == stamp_ns), None)
 
     wait_for(lambda: found() is not None, timeout, f"the disparity stamped {stamp_ns} ns")
     return _disp(found())
@@ -317,6 +318,7 @@ def test_without_adaptation_nothing_changes_and_a_burst_stays_bounded(ros_contex
     from test_node import wait_for
 
     from cot_stereo_ros.engine import StereoEngine
+    from cot_stereo_ros.sync import stamp_to_ns
 
     scenes = hazy_scenes[:3]
     h = _node_harness(ros_context, StereoEngine(occlusion="none"), {})
@@ -353,7 +355,7 @@ def test_without_adaptation_nothing_changes_and_a_burst_stays_bounded(ros_contex
                  >= stats["pairs"] - (0 if not h.node._slot.pending else 1) and not h.node._processing, 60,
                  "the burst to drain")
         stats = h.node.statistics()
-        stamps = [m.header.stamp.sec * SEC + m.header.stamp.nanosec for m in h.received["disparity"]]
+        stamps = [stamp_to_ns(m.header.stamp) for m in h.received["disparity"]]
         assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
         assert stats["pairs"] - pairs0 == 60
         # every pair of the burst was published or dropped as superseded: nothing queued up behind the learner
