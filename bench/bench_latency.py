@@ -18,6 +18,8 @@ Usage:
     .venv/bin/python bench/bench_latency.py --leastereo-full    # also LEAStereo at 1242x375 (slow, GBs)
     .venv/bin/python bench/bench_latency.py --backbones fast --backends torch --scales 1.0 0.75 0.6
                                                                 # the engine's inference scale (speed knob)
+    .venv/bin/python bench/bench_latency.py --backbones fast --backends torch --scales 0.6 0.7 \
+        --only "profile realtime" "@ scale [0-9.]+$"            # the realtime profile, with and without its fusion
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import resource
 import statistics
 import subprocess
@@ -146,11 +149,24 @@ def _configs(args) -> list[tuple[str, dict]]:
                                            "fill": True, "fuse": True, "fuse_bm": True, **sc, **pc}))  # both fusions
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                            "fuse_bm": True, **sc, **pc}))  # one view + StereoBM fusion
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "fuse": True,
+                                           "fusion": _realtime_fusion(), "realtime_fusion": True,
+                                           **sc, **pc}))  # profile realtime: one view + half-resolution SGBM
                         for fo in args.fusion_options:  # other confidence tests for the fusion
                             out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                                "occlusion": True, "fill": True, "fuse": True,
                                                "fusion": json.loads(fo), **sc, **pc}))
+    if args.only:  # the classical references stay: every ratio needs them
+        out = [(size, c) for size, c in out if c["kind"] != "model" or any(re.search(k, _name(c)) for k in args.only)]
     return out
+
+
+def _realtime_fusion() -> dict:
+    """The realtime profile's fuse_sgbm_config (config/fusion_realtime.yaml) as the worker's ``fusion``."""
+    from cot_stereo_ros.config import config_path, load_yaml
+    from cot_stereo_ros.profiles import REALTIME_FUSION
+
+    return dict(load_yaml(config_path(REALTIME_FUSION)))
 
 
 def _name(cfg: dict) -> str:
@@ -162,7 +178,8 @@ def _name(cfg: dict) -> str:
     scale += f" {cfg['precision']}" if cfg.get("precision") else ""
     extra = ((" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
              + (" + SGBM fusion" if cfg.get("fuse") else "") + (" + StereoBM fusion" if cfg.get("fuse_bm") else "")
-             + (" " + json.dumps(cfg["fusion"], separators=(",", ":")) if cfg.get("fusion") else ""))
+             + (" (profile realtime's: half resolution)" if cfg.get("realtime_fusion") else
+                " " + json.dumps(cfg["fusion"], separators=(",", ":")) if cfg.get("fusion") else ""))
     if cfg.get("options"):
         extra += " " + json.dumps(cfg["options"], separators=(",", ":"))
     return f"{cfg['backbone']} / {cfg['backend']}{scale}{extra}"
@@ -183,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fusion-options", nargs="*", default=[], metavar="JSON",
                    help="also the node's defaults with these fuse_sgbm confidence tests, e.g. '{\"lr_tolerance\": 0}', "
                         "and census-cost choice, e.g. '{\"sgbm_select\": {\"enabled\": false}}'")
+    p.add_argument("--only", nargs="*", default=[], metavar="TEXT",
+                   help="time only the model configurations whose name matches one of these regular expressions "
+                        "(SGBM and BM always)")
     p.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median reported)")
     p.add_argument("--repeat", type=int, default=1,
                    help="rounds over all configurations (each a fresh subprocess); the table reports medians")

@@ -20,8 +20,10 @@ StereoBM's confident matches where SGBM is not confident: ``fuse_sgbm`` and ``fu
 fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8, StereoBM's
 confident matches fused),
 ``node@S`` and ``network@S`` (those two with the network at inference scale S, e.g. 1.5:
-upsampled views), ``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU), ``realtime_bm@S``
-(the same with StereoBM's confident matches fused), ``balanced_nobm`` (balanced without its
+upsampled views), ``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU:
+one view, SGBM's confident matches at half resolution fused, config/fusion_realtime.yaml;
+``network@S`` is the profile without its fusion), ``realtime_bm@S``
+(the profile with StereoBM's confident matches fused instead), ``balanced_nobm`` (balanced without its
 StereoBM fusion), ``int8`` (the
 left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``; not in the default set:
 each image size is quantised once, about half a minute), ``sgbm``
@@ -120,8 +122,8 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None],
             elif cfg.startswith("network@"):
                 eng = StereoEngine(ckpt, occlusion="none", scale=float(cfg[8:]))
             elif cfg.startswith(("realtime@", "realtime_bm@")):  # profile realtime at a fixed scale (what it
-                eng = StereoEngine(ckpt, occlusion="none", scale=float(cfg.split("@", 1)[1]),  # measured on a CPU)
-                                   precision=fastest_precision("cpu")[0], fuse_bm=cfg.startswith("realtime_bm@"))
+                eng = _profile_engine(ckpt, "realtime", scale=float(cfg.split("@", 1)[1]),  # measured on a CPU)
+                                      fuse_bm=True if cfg.startswith("realtime_bm@") else None)
             elif cfg == "int8":  # the network alone, ONNX Runtime int8 (quantised per image size, cached)
                 eng = StereoEngine(ckpt, backend="onnxruntime", precision="int8", occlusion="none")
             else:
@@ -130,6 +132,18 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None],
             label = cfg if len(checkpoints) == 1 else f"{name}:{cfg}"
             runners[label] = (lambda e: lambda p: np.asarray(e.infer(p.left, p.right).disparity, np.float32))(eng)
     return runners
+
+
+def _profile_engine(ckpt: str | None, profile: str, **explicit: Any) -> Any:
+    """The engine a profile gives (with ``explicit`` settings on top), as the node builds it."""
+    from cot_stereo_ros.cli_common import fusion_options
+    from cot_stereo_ros.engine import StereoEngine
+    from cot_stereo_ros.profiles import resolve_profile
+
+    st = resolve_profile(profile, explicit).settings
+    return StereoEngine(ckpt, scale=st["scale"], precision=st["precision"], fill_inconsistent=st["fill_inconsistent"],
+                        occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], fuse_bm=st["fuse_bm"],
+                        **(fusion_options(st["fuse_sgbm_config"]) if st["fuse_sgbm"] else {}))
 
 
 def run(data: Path, groups: list[str], configs: list[str], checkpoints: dict[str, str | None],

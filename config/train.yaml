@@ -36,6 +36,9 @@ proxy:                  # confident classical matches, cot_stereo_ros.proxy.Prox
   agree_network: null   # keep only matches the starting network agrees with within this many px (null: off)
   planes: false         # also label the pixels of image segments whose matches lie on a plane, by that plane
                         # (cot_stereo_ros.planes, config/fusion.yaml's planes settings)
+  resolution: 1.0       # SGBM matches the views resized by this (0.5: a quarter of the pixels, half the range;
+                        # the realtime profile's fusion), its matches scaled back; the tests stay in full-size px
+  grey: false           # SGBM matches the grey images (one channel: about half the time) instead of the colour ones
 schedule:
   epochs: 20            # T_max in epochs (used when steps is null)
   steps: null           # T_max in optimiser steps (wins over epochs)

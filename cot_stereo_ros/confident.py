@@ -67,6 +67,8 @@ class ProxyConfig:
     edge_step: float
     agree_network: float | None
     planes: bool
+    resolution: float
+    grey: bool
 
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None = None) -> "ProxyConfig":
@@ -84,7 +86,17 @@ class ProxyConfig:
             raise ProxyError(f"proxy agree_network must be a tolerance > 0 px or null, got {out.agree_network!r}")
         if not isinstance(out.planes, bool):
             raise ProxyError(f"proxy planes must be true or false, got {out.planes!r}")
+        if isinstance(out.resolution, bool) or not isinstance(out.resolution, (int, float)) \
+                or not 0.1 <= out.resolution <= 1.0:
+            raise ProxyError(f"proxy resolution must be a number in [0.1, 1], got {out.resolution!r}")
+        if not isinstance(out.grey, bool):
+            raise ProxyError(f"proxy grey must be true or false, got {out.grey!r}")
         return out
+
+    @property
+    def matched_range(self) -> int:
+        """SGBM's range on the views it matches (``num_disp`` times ``resolution``, a multiple of 16)."""
+        return max(16, int(self.num_disp * self.resolution) // 16 * 16)
 
 
 @dataclass
@@ -170,18 +182,45 @@ def select_by_cost(network: np.ndarray, confident: np.ndarray, left: np.ndarray,
     left, right = _checked_pair(left, right, "sgbm_select")
     if _too_small(left, proxy.block_size):
         return _none_confident(left)
-
-    def unfiltered(width: int) -> Any:
-        return sgbm_matcher(width, 3, proxy.num_disp, proxy.block_size, uniqueness=0, speckle_size=0, speckle_range=0)
-
-    raw = padded_compute(unfiltered, left, right, proxy.num_disp)
-    match = raw.astype(np.float32) / 16.0
+    match = sgbm_match(left, right, proxy, filtered=False)
     census_l, census_r = census_transform(grey(left), cfg.census_radius), census_transform(grey(right), cfg.census_radius)
     cost_net = census_cost(census_l, census_r, network, cfg.window)
     cost_match = census_cost(census_l, census_r, match, cfg.window)
-    take = (~confident & (raw >= 0) & (match >= max(proxy.min_disparity, 0.0))
+    take = (~confident & (match >= 0) & (match >= max(proxy.min_disparity, 0.0))
             & ~(np.abs(match - network) <= cfg.min_gap) & (cost_match < cfg.ratio * cost_net))  # NaN: differs
     return match, take
+
+
+def sgbm_match(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig, filtered: bool = True) -> np.ndarray:
+    """SGBM's disparity of ``left`` (float32, in ``left``'s pixels; -1 where it has no match) on the
+    views padded by its range (:func:`.baselines.padded_compute`) and resized by ``cfg.resolution``
+    (below 1: a quarter of the pixels and half the range at 0.5, each match scaled back and
+    spread over the pixels it stands for), on the grey images if ``cfg.grey`` (one channel: about
+    half the time). ``filtered``: with ``cfg``'s uniqueness and speckle filters; else without (the
+    census-cost choice's candidate)."""
+    import cv2
+
+    h, w = left.shape[:2]
+    f, nd = cfg.resolution, cfg.matched_range
+    small = (max(1, round(w * f)), max(1, round(h * f))) if f < 1.0 else (w, h)
+    views = [cv2.resize(im, small, interpolation=cv2.INTER_AREA) for im in (left, right)] if f < 1.0 else [left, right]
+    if cfg.grey:
+        views = [grey(im) for im in views]
+    if _too_small(views[0], cfg.block_size):
+        return np.full((h, w), -1.0, np.float32)
+    channels = 1 if cfg.grey else 3
+
+    def matcher(width: int) -> Any:
+        if filtered:
+            return sgbm_matcher(width, channels, nd, cfg.block_size, uniqueness=cfg.uniqueness,
+                                speckle_size=cfg.speckle_size, speckle_range=cfg.speckle_range)
+        return sgbm_matcher(width, channels, nd, cfg.block_size, uniqueness=0, speckle_size=0, speckle_range=0)
+
+    d = padded_compute(matcher, *views, nd).astype(np.float32) / 16.0
+    if f < 1.0:
+        d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+        d = np.where(d >= 0, d * np.float32(w / small[0]), np.float32(-1.0))
+    return np.where(d >= 0, d, np.float32(-1.0)).astype(np.float32, copy=False)
 
 
 def bm_confident(left: np.ndarray, right: np.ndarray, cfg: BMConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -251,24 +290,16 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig | None = 
     if _too_small(left, cfg.block_size):
         return _none_confident(left)
     w = left.shape[1]
-
-    def matcher(width: int) -> Any:
-        return sgbm_matcher(width, 3, cfg.num_disp, cfg.block_size, uniqueness=cfg.uniqueness,
-                            speckle_size=cfg.speckle_size, speckle_range=cfg.speckle_range)
-
-    raw_l = padded_compute(matcher, left, right, cfg.num_disp)
-    d_l = raw_l.astype(np.float32) / 16.0
-    ok = raw_l >= 0
+    d_l = sgbm_match(left, right, cfg)
+    ok = d_l >= 0
     if cfg.lr_tolerance > 0:  # the right view's disparity, by the mirrored problem
         mirrored = np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1])
-        raw_r = padded_compute(matcher, *mirrored, cfg.num_disp)[:, ::-1]
-        d_r = raw_r.astype(np.float32) / 16.0
+        d_r = sgbm_match(*mirrored, cfg)[:, ::-1]
         xs = np.arange(w, dtype=np.float32)[None, :]
         xr = np.rint(xs - d_l).astype(np.int64)
         inside = (xr >= 0) & (xr < w)
         dr_at = np.take_along_axis(d_r, np.clip(xr, 0, w - 1), axis=1)
-        ok_r = np.take_along_axis(raw_r >= 0, np.clip(xr, 0, w - 1), axis=1)
-        ok &= inside & ok_r & (np.abs(d_l - dr_at) <= cfg.lr_tolerance)
+        ok &= inside & (dr_at >= 0) & (np.abs(d_l - dr_at) <= cfg.lr_tolerance)
     ok &= d_l >= max(cfg.min_disparity, 0.0)
     if cfg.edge_margin > 0:
         ok &= ~near_side_of_edges(d_l, ok, cfg.edge_margin, cfg.edge_step)

@@ -208,9 +208,10 @@ class StereoEngine:
     background row neighbour (needs the right-view pass on every call; see docs/EXPERIMENTS.md).
     ``lr_blend`` in [0, 1] (with ``fill_inconsistent``): where the check passes, the disparity is
     ``(1 - lr_blend) d_L + lr_blend d_R(x - d_L)``; 0 keeps the left view's estimate.
-    ``fuse_sgbm``: where OpenCV SGBM's match on the full-resolution pair passes the proxy labels'
+    ``fuse_sgbm``: where OpenCV SGBM's match on the pair passes the proxy labels'
     confidence tests (:mod:`.confident`, ``fusion`` = overrides of config/train.yaml's ``proxy``
-    section), it replaces the network's disparity (the occlusion map stays the network's). On the
+    section, e.g. ``{"resolution": 0.5}``: SGBM on the views at half size, the realtime profile's
+    fusion), it replaces the network's disparity (the occlusion map stays the network's). On the
     real development set the fusion lowers D1 by 19-26 % per group, at the cost of three SGBM runs
     per pair with the choice below (docs/BENCHMARKS.md). ``fuse_bm``: the same with OpenCV StereoBM's confident matches (one run
     with its own checks, about a third of SGBM's time; ``bm_fusion`` = overrides of
@@ -339,6 +340,8 @@ class StereoEngine:
         params = f", {self._info['params']:,} params" if self._info["params"] else ""
         fill = f"; left-right fill (blend {self.lr_blend:g})" if self.fill_inconsistent else ""
         fuse = f"; confident {self.fused_matchers} matches fused" if self.fused_matchers else ""
+        if self.fuse_sgbm and self.fusion.resolution < 1.0:
+            fuse += f" (SGBM on the views at {self.fusion.resolution:g} resolution)"
         if self.fuse_sgbm and self.selection.enabled:
             fuse += ", SGBM's unfiltered match where its census cost is lower"
         if fuse and self.fill_inconsistent:

@@ -212,13 +212,16 @@ def evaluate(dataset: str | Path, methods: Sequence[str] = METHODS, checkpoint: 
     if profile is not None:
         try:
             res = resolve_profile(profile, {"scale": scale, "precision": precision, "fill_inconsistent": fill_inconsistent,
-                                            "fuse_sgbm": fuse_sgbm, "fuse_bm": fuse_bm}, device=device)
+                                            "fuse_sgbm": fuse_sgbm, "fuse_bm": fuse_bm,
+                                            "fuse_sgbm_config": str(fuse_sgbm_config) if fuse_sgbm_config else None},
+                                  device=device)
         except ValueError as exc:
             raise EvaluateError(str(exc)) from None
         log(res.summary())
         scale, precision = res.settings["scale"], res.settings["precision"]
         fill_inconsistent, occlusion = res.settings["fill_inconsistent"], res.settings["occlusion"]
         fuse_sgbm, fuse_bm = res.settings["fuse_sgbm"], res.settings["fuse_bm"]
+        fuse_sgbm_config = res.settings["fuse_sgbm_config"]
     scale = 1.0 if scale is None else scale
     precision = "auto" if precision is None else precision
     fill_inconsistent, fuse_sgbm, fuse_bm = bool(fill_inconsistent), bool(fuse_sgbm), bool(fuse_bm)

@@ -130,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise InferBagError(f"--checkpoint {checkpoint}: no such file")
         blend = {} if args.lr_blend is None else {"lr_blend": args.lr_blend}
         given = {"scale": args.scale, "precision": args.precision, "fill_inconsistent": args.fill_inconsistent,
-                 "fuse_sgbm": args.fuse_sgbm, "fuse_bm": args.fuse_bm}
+                 "fuse_sgbm": args.fuse_sgbm, "fuse_bm": args.fuse_bm, "fuse_sgbm_config": args.fuse_sgbm_config}
         res = resolve_profile(args.profile or "accurate", given, device=args.device)
         log.info(res.summary())
         st = res.settings
@@ -140,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=st["fill_inconsistent"],
                                   precision=st["precision"], scale=1.0 if st["scale"] == "auto" else st["scale"],
                                   occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], fuse_bm=st["fuse_bm"], **blend,
-                                  **(fusion_options(args.fuse_sgbm_config) if st["fuse_sgbm"] else {}))
+                                  **(fusion_options(st["fuse_sgbm_config"]) if st["fuse_sgbm"] else {}))
         except ValueError as exc:
             raise InferBagError(str(exc)) from None
         pending = [st["scale"] == "auto"]  # realtime: measured on the first pair, as the node does

@@ -1,26 +1,31 @@
 """Inference profiles: one switch for the settings that trade accuracy for speed (torch-free).
 
-``profile`` sets six engine options together; any of them given explicitly (a ROS parameter
+``profile`` sets seven engine options together; any of them given explicitly (a ROS parameter
 passed at start-up, a CLI flag) overrides the profile's value:
 
-| profile | scale | precision | fill_inconsistent | occlusion | fuse_sgbm | fuse_bm |
-|---|---|---|---|---|---|---|
-| ``accurate`` (the defaults) | 1.0 | auto | true | range | true | false |
-| ``balanced`` | 0.8 | fastest | true | range | false | true |
-| ``realtime`` | auto | fastest | false | none | false | false |
+| profile | scale | precision | fill_inconsistent | occlusion | fuse_sgbm | fuse_bm | fuse_sgbm_config |
+|---|---|---|---|---|---|---|---|
+| ``accurate`` (the defaults) | 1.0 | auto | true | range | true | false | (the shipped fusion) |
+| ``balanced`` | 0.8 | fastest | true | range | false | true | |
+| ``realtime`` | auto | fastest | false | none | true | false | ``config/fusion_realtime.yaml`` |
 
 - *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
   1.1-1.3x faster at the same accuracy, docs/EXPERIMENTS.md), fp32 otherwise.
-- *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which the network's one-view
-  pass takes at most :data:`REALTIME_BUDGET` (0.9) of OpenCV SGBM's time on the same frame (grey),
-  measured once on the first frame in alternating blocks (:func:`pick_realtime_scale`); 0.5 if
-  none does. A fixed ``scale`` skips the measurement.
+- *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which one view of the network
+  and the profile's fusion together take at most :data:`REALTIME_BUDGET` (0.9) of OpenCV SGBM's
+  time on the same frame (grey), measured once on the first frame in alternating blocks
+  (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.
 - ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
   they pass the proxy labels' tests, and its unfiltered match elsewhere where its census cost is
-  clearly lower (``StereoEngine(fuse_sgbm=True)``; three SGBM runs per pair).
+  clearly lower, then the planes of image segments (``StereoEngine(fuse_sgbm=True)``; three SGBM
+  runs and a segmentation per pair).
+- ``fuse_sgbm`` in realtime, with :data:`REALTIME_FUSION`: one SGBM run on the views at half
+  resolution (about a third of full SGBM's time), its confident matches (OpenCV's own checks and
+  the proxy tests but the mirrored left-right check) in the network's place; no census choice,
+  no planes. At the lower network scale it leaves, the fused output is better on every real group
+  and worse on the synthetic scenes (docs/EXPERIMENTS.md, "SGBM at half resolution in realtime").
 - ``fuse_bm`` (balanced): the same with OpenCV StereoBM's (one run, about a third of SGBM's
-  time). Not in realtime: there its cost would lower the measured scale, and at the lower scale
-  the fused output was worse on the synthetic scenes than the plain one (docs/EXPERIMENTS.md).
+  time).
 
 The CPU capability check is injectable (``bf16=``) so tests cover machines with and without it.
 """
@@ -33,18 +38,19 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 PROFILES = ("accurate", "balanced", "realtime")
-KEYS = ("scale", "precision", "fill_inconsistent", "occlusion", "fuse_sgbm", "fuse_bm")
+KEYS = ("scale", "precision", "fill_inconsistent", "occlusion", "fuse_sgbm", "fuse_bm", "fuse_sgbm_config")
+REALTIME_FUSION = "fusion_realtime.yaml"  # the realtime profile's fuse_sgbm_config, shipped in config/
 REALTIME_SCALES = (1.0, 0.9, 0.8, 0.75, 0.7, 0.6, 0.5)
 # The one-view pass may take this share of SGBM's time at start-up: a margin for the host's noise, which
 # moved the start-up ratio by 10-25 % against bench_latency's multi-round figure (docs/BENCHMARKS.md, "Node").
 REALTIME_BUDGET = 0.9
 _TABLE: dict[str, dict[str, Any]] = {
     "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range", "fuse_sgbm": True,
-                 "fuse_bm": False},
+                 "fuse_bm": False, "fuse_sgbm_config": None},
     "balanced": {"scale": 0.8, "precision": "fastest", "fill_inconsistent": True, "occlusion": "range",
-                 "fuse_sgbm": False, "fuse_bm": True},
+                 "fuse_sgbm": False, "fuse_bm": True, "fuse_sgbm_config": None},
     "realtime": {"scale": "auto", "precision": "fastest", "fill_inconsistent": False, "occlusion": "none",
-                 "fuse_sgbm": False, "fuse_bm": False},
+                 "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": REALTIME_FUSION},
 }
 
 
@@ -91,6 +97,7 @@ class Resolved:
         return (f"profile {self.profile}: scale {s['scale']}, precision {s['precision']}, fill_inconsistent "
                 f"{str(s['fill_inconsistent']).lower()}, occlusion {s['occlusion']}, fuse_sgbm "
                 f"{str(s['fuse_sgbm']).lower()}, fuse_bm {str(s['fuse_bm']).lower()}" +
+                (f", fuse_sgbm_config {s['fuse_sgbm_config']}" if s["fuse_sgbm"] and s.get("fuse_sgbm_config") else "") +
                 (f" ({'; '.join(self.reasons)})" if self.reasons else ""))
 
 
@@ -101,12 +108,13 @@ def resolve_profile(profile: str, explicit: Mapping[str, Any] | None = None, dev
         raise ProfileError(f"profile must be one of {', '.join(PROFILES)}, got {profile!r}")
     settings = dict(_TABLE[profile])
     reasons: list[str] = []
-    given = {k: v for k, v in (explicit or {}).items() if k in KEYS and v is not None}
+    given = {k: v for k, v in (explicit or {}).items() if k in KEYS and v is not None and v != ""}
     if settings["precision"] == "fastest" and "precision" not in given:
         settings["precision"], why = fastest_precision(device, bf16)
         reasons.append(f"precision {settings['precision']}: {why}")
     if settings["scale"] == "auto" and "scale" not in given:
-        reasons.append("scale: the largest at which one view takes no longer than SGBM, measured on the first frame")
+        reasons.append("scale: the largest at which one view (with the fusion, if on) takes no longer than SGBM, "
+                       "measured on the first frame")
     for k, v in given.items():
         if settings.get(k) != v:
             reasons.append(f"{k} {v} given explicitly")
@@ -117,6 +125,10 @@ def resolve_profile(profile: str, explicit: Mapping[str, Any] | None = None, dev
             reasons.append(f"{other} false: {on} given")
     if settings["precision"] == "fastest":  # only when given as such
         settings["precision"] = fastest_precision(device, bf16)[0]
+    if settings["fuse_sgbm_config"] == REALTIME_FUSION and "fuse_sgbm_config" not in given:
+        from .config import config_path
+
+        settings["fuse_sgbm_config"] = str(config_path(REALTIME_FUSION))
     return Resolved(profile, settings, reasons)
 
 

@@ -58,6 +58,28 @@ def test_confident_matches_reach_the_left_columns(street):
     assert ok[:, -cfg.num_disp:].mean() > 0.5 * ok[:, cfg.num_disp:-cfg.num_disp].mean()  # the mirrored check too
 
 
+def test_confident_matches_at_half_resolution_are_in_full_size_pixels_and_right(street):
+    """``resolution`` 0.5 (the realtime profile's fusion): SGBM on the views at half size, its
+    matches scaled back to the full-size pixels; about as many of them, less often right."""
+    full_d, full_ok = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"lr_tolerance": 0}))
+    d, ok = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"lr_tolerance": 0, "resolution": 0.5}))
+    assert d.shape == street.disp_left.shape and ok.shape == d.shape and np.all(d[~ok] == 0)
+    truth, full_truth = (m & street.valid & ~street.occ_left for m in (ok, full_ok))
+    err, full_err = np.abs(d - street.disp_left)[truth], np.abs(full_d - street.disp_left)[full_truth]
+    assert 0.8 * full_ok.mean() < ok.mean() and np.median(err) < 1.0  # on a 621x188 scene matched at 310x94:
+    assert (err > 3.0).mean() < 2 * (full_err > 3.0).mean()  # 12 % gross errors against 7 % at full size
+    assert np.median(d[truth] / street.disp_left[truth]) == pytest.approx(1.0, abs=0.05)  # not half-size px
+    assert ProxyConfig.from_dict({"resolution": 0.5}).matched_range == 96
+    with pytest.raises(ProxyError, match="resolution"):
+        ProxyConfig.from_dict({"resolution": 0.0})
+    dg, okg = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"lr_tolerance": 0, "resolution": 0.5,
+                                                                             "grey": True}))
+    grey_err = np.abs(dg - street.disp_left)[okg & street.valid & ~street.occ_left]  # one channel: other matches,
+    assert not np.array_equal(okg, ok) and (grey_err > 3.0).mean() < 0.2 and np.median(grey_err) < 1.0  # most right
+    with pytest.raises(ProxyError, match="grey"):
+        ProxyConfig.from_dict({"grey": "yes"})
+
+
 def test_stricter_tests_keep_fewer_pixels(street):
     loose = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"uniqueness": 5, "lr_tolerance": 0}))[1]
     strict = proxy_labels(street.left, street.right, ProxyConfig.from_dict({"uniqueness": 25, "lr_tolerance": 0.5}))[1]

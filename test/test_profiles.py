@@ -4,22 +4,25 @@ from __future__ import annotations
 
 import pytest
 
-from cot_stereo_ros.profiles import (PROFILES, ProfileError, cpu_has_bf16, fastest_precision, pick_realtime_scale,
-                                     resolve_profile)
+from cot_stereo_ros.config import config_path
+from cot_stereo_ros.profiles import (PROFILES, REALTIME_FUSION, ProfileError, cpu_has_bf16, fastest_precision,
+                                     pick_realtime_scale, resolve_profile)
+
+RT_FUSION = str(config_path(REALTIME_FUSION))
 
 DOC = {  # the table of cot_stereo_ros/profiles.py and the README
     ("accurate", False): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
-                          "fuse_sgbm": True, "fuse_bm": False},
+                          "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": None},
     ("accurate", True): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
-                         "fuse_sgbm": True, "fuse_bm": False},
+                         "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": None},
     ("balanced", False): {"scale": 0.8, "precision": "fp32", "fill_inconsistent": True, "occlusion": "range",
-                          "fuse_sgbm": False, "fuse_bm": True},
+                          "fuse_sgbm": False, "fuse_bm": True, "fuse_sgbm_config": None},
     ("balanced", True): {"scale": 0.8, "precision": "bf16", "fill_inconsistent": True, "occlusion": "range",
-                         "fuse_sgbm": False, "fuse_bm": True},
+                         "fuse_sgbm": False, "fuse_bm": True, "fuse_sgbm_config": None},
     ("realtime", False): {"scale": "auto", "precision": "fp32", "fill_inconsistent": False, "occlusion": "none",
-                          "fuse_sgbm": False, "fuse_bm": False},
+                          "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": RT_FUSION},
     ("realtime", True): {"scale": "auto", "precision": "bf16", "fill_inconsistent": False, "occlusion": "none",
-                         "fuse_sgbm": False, "fuse_bm": False},
+                         "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": RT_FUSION},
 }
 
 
@@ -29,13 +32,18 @@ def test_each_profile_gives_the_documented_settings(profile, bf16):
 
 
 def test_explicit_settings_override_the_profile():
-    r = resolve_profile("realtime", {"scale": 0.6, "fill_inconsistent": True, "precision": None, "fuse_sgbm": True},
+    r = resolve_profile("realtime", {"scale": 0.6, "fill_inconsistent": True, "precision": None, "fuse_sgbm": False},
                         bf16=True)
     assert r.settings == {"scale": 0.6, "precision": "bf16", "fill_inconsistent": True, "occlusion": "none",
-                          "fuse_sgbm": True, "fuse_bm": False}
+                          "fuse_sgbm": False, "fuse_bm": False, "fuse_sgbm_config": RT_FUSION}
     assert any("scale 0.6 given explicitly" in x for x in r.reasons)
     assert resolve_profile("balanced", {"precision": "fp32"}, bf16=True).settings["precision"] == "fp32"
     assert resolve_profile("realtime", device="cuda:0").settings["precision"] == "fp16"
+    # the user's fusion file replaces the realtime profile's; an empty one (the node's default) does not
+    assert resolve_profile("realtime", {"fuse_sgbm_config": "/my/fusion.yaml"}).settings["fuse_sgbm_config"] == \
+        "/my/fusion.yaml"
+    assert resolve_profile("realtime", {"fuse_sgbm_config": ""}).settings["fuse_sgbm_config"] == RT_FUSION
+    assert "fuse_sgbm_config" in resolve_profile("realtime").summary()
 
 
 def test_an_explicit_matcher_replaces_the_profiles():
@@ -45,6 +53,8 @@ def test_an_explicit_matcher_replaces_the_profiles():
     assert r.settings["fuse_bm"] and not r.settings["fuse_sgbm"]
     r = resolve_profile("accurate", {"fuse_bm": True, "fuse_sgbm": True})  # both given: both (SGBM first)
     assert r.settings["fuse_bm"] and r.settings["fuse_sgbm"]
+    r = resolve_profile("realtime", {"fuse_bm": True})  # realtime's half-resolution SGBM gives way too
+    assert r.settings["fuse_bm"] and not r.settings["fuse_sgbm"]
 
 
 def test_bad_profile_lists_what_is_accepted():
@@ -160,6 +170,32 @@ def test_node_fuse_sgbm_config_reaches_the_engine_and_bad_keys_are_named(ros_con
     with pytest.raises(NodeConfigError, match="fuse_sgbm_config"):
         DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm_config",
                                                                           value=str(tmp_path / "none.yaml"))])
+
+
+def test_node_realtime_profile_fuses_sgbm_at_half_resolution_without_the_slow_steps(ros_context, tmp_path):
+    pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+
+    from cot_stereo_ros.ros.node import DisparityNode
+
+    node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("profile", value="realtime"),
+                                                                   Parameter("scale", value=0.6)])
+    try:
+        e = node.engine
+        assert e.fuse_sgbm and e.fusion.resolution == 0.5 and e.fusion.lr_tolerance == 0.0
+        assert not e.selection.enabled and not e.plane_completion and not e.fill_inconsistent
+        assert "at 0.5 resolution" in node.summary()
+    finally:
+        node.destroy_node()
+    own = tmp_path / "mine.yaml"
+    own.write_text("uniqueness: 20\n")  # the user's file replaces the profile's: full resolution, its own tests
+    node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("profile", value="realtime"),
+                                                                   Parameter("scale", value=0.6),
+                                                                   Parameter("fuse_sgbm_config", value=str(own))])
+    try:
+        assert node.engine.fusion.resolution == 1.0 and node.engine.fusion.uniqueness == 20
+    finally:
+        node.destroy_node()
 
 
 def test_node_balanced_profile_fuses_stereobm_and_an_explicit_matcher_replaces_it(ros_context):

@@ -328,7 +328,8 @@ class DisparityNode(Node):
         """``profile`` with the start-up overrides of the settings it sets (profiles.KEYS) on top."""
         p = self._param
         names = {"scale": "scale", "precision": "precision", "fill_inconsistent": "fill_inconsistent",
-                 "occlusion": "occlusion.method", "fuse_sgbm": "fuse_sgbm", "fuse_bm": "fuse_bm"}
+                 "occlusion": "occlusion.method", "fuse_sgbm": "fuse_sgbm", "fuse_bm": "fuse_bm",
+                 "fuse_sgbm_config": "fuse_sgbm_config"}
         explicit = {k: p(n) for k, n in names.items() if n in self._parameter_overrides}
         return resolve_profile(p("profile"), explicit, device=p("device"))
 
@@ -428,13 +429,13 @@ class DisparityNode(Node):
         p = self._param
         s = self._profile.settings
         options: dict = {}
-        if p("fuse_sgbm_config"):
+        if s["fuse_sgbm_config"]:  # the user's file, or the profile's (realtime); checked even if unused
             from cot_stereo_ros.confident import fusion_file
 
             try:
-                options = fusion_file(p("fuse_sgbm_config"))
+                options = fusion_file(s["fuse_sgbm_config"])
             except (ValueError, OSError) as exc:
-                raise NodeConfigError(f"fuse_sgbm_config {p('fuse_sgbm_config')}: {str(exc).splitlines()[0]}") from None
+                raise NodeConfigError(f"fuse_sgbm_config {s['fuse_sgbm_config']}: {str(exc).splitlines()[0]}") from None
         try:
             return StereoEngine(checkpoint=p("checkpoint") or None, backend=p("backend"), device=p("device"),
                                 threads=p("threads") or None, scale=1.0 if s["scale"] == "auto" else s["scale"],
