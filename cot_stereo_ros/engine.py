@@ -402,19 +402,27 @@ class StereoEngine:
 
     def calibrate_scale(self, left: np.ndarray, right: np.ndarray, runs: int = 3) -> tuple[float, dict[str, Any]]:
         """Set ``scale`` to the largest of ``profiles.REALTIME_SCALES`` at which one view of this pair
-        takes no longer than OpenCV SGBM on it (the realtime profile); returns (scale, timings).
-        SGBM runs on the grey images, as stereo_image_proc and ``bench/bench_latency.py`` run it
-        (on the three colour channels it takes 1.2-1.4x as long)."""
+        (with the fusion of classical matches, if on) takes no longer than OpenCV SGBM on it (the
+        realtime profile); where even the smallest scale with the fusion is slower than SGBM, the
+        fusion is switched off (``profiles.pick_realtime_setting``). Returns (scale, timings;
+        "fusion_dropped": True where it was). SGBM runs on the grey images, as stereo_image_proc and
+        ``bench/bench_latency.py`` run it (on the three colour channels it takes 1.2-1.4x as long)."""
         from .baselines import grey, sgbm_disparity
-        from .profiles import pick_realtime_scale
+        from .profiles import pick_realtime_setting
 
-        def network(scale: float) -> None:
+        matchers = self.fuse_sgbm, self.fuse_bm
+
+        def network(scale: float, fused: bool) -> None:
             self.scale = float(scale)
+            self.fuse_sgbm, self.fuse_bm = matchers if fused else (False, False)
             self.infer(left, right, occlusion=False)
 
         grey_left, grey_right = grey(left), grey(right)
-        scale, timing = pick_realtime_scale(network, lambda: sgbm_disparity(grey_left, grey_right), runs=runs)
+        scale, fused, timing = pick_realtime_setting(network, lambda: sgbm_disparity(grey_left, grey_right),
+                                                     any(matchers), runs=runs)
         self.scale = float(scale)
+        self.fuse_sgbm, self.fuse_bm = matchers if fused else (False, False)
+        timing["fusion_dropped"] = any(matchers) and not fused
         return scale, timing
 
     def infer(self, left: np.ndarray, right: np.ndarray, occlusion: bool | None = None) -> StereoOutput:

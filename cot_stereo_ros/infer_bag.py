@@ -157,8 +157,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             for pair in src.pairs(tap=copy):
                 if pending[0]:
                     pending[0] = False
-                    scale, _ = engine.calibrate_scale(pair.left, pair.right)
-                    log.info(f"profile realtime: scale {scale:g} (one view no slower than SGBM on this CPU)")
+                    scale, timing = engine.calibrate_scale(pair.left, pair.right)
+                    log.info(f"profile realtime: scale {scale:g} (one view no slower than SGBM on this CPU)" +
+                             ("; the fusion switched off: with it even the smallest scale was slower than SGBM"
+                              if timing.get("fusion_dropped") else ""))
                 result = engine.infer(pair.left, pair.right)
                 rig = src.report.rig
                 if rig is not None and (rig.width, rig.height) != (pair.left.shape[1], pair.left.shape[0]):

@@ -14,7 +14,9 @@ passed at start-up, a CLI flag) overrides the profile's value:
 - *auto* scale (realtime): the largest of :data:`REALTIME_SCALES` at which one view of the network
   and the profile's fusion together take at most :data:`REALTIME_BUDGET` (0.9) of OpenCV SGBM's
   time on the same frame (grey), measured once on the first frame in alternating blocks
-  (:func:`pick_realtime_scale`); 0.5 if none does. A fixed ``scale`` skips the measurement.
+  (:func:`pick_realtime_scale`); 0.5 if none does, and where even 0.5 with the fusion takes longer
+  than SGBM (:data:`REALTIME_LIMIT`), the fusion is switched off and the scale measured again
+  (:func:`pick_realtime_setting`). A fixed ``scale`` skips the measurement.
 - ``fuse_sgbm`` (accurate): OpenCV SGBM's confident matches replace the network's disparity where
   they pass the proxy labels' tests, and its unfiltered match elsewhere where its census cost is
   clearly lower, then the planes of image segments (``StereoEngine(fuse_sgbm=True)``; three SGBM
@@ -44,6 +46,9 @@ REALTIME_SCALES = (1.0, 0.9, 0.8, 0.75, 0.7, 0.6, 0.5)
 # The one-view pass may take this share of SGBM's time at start-up: a margin for the host's noise, which
 # moved the start-up ratio by 10-25 % against bench_latency's multi-round figure (docs/BENCHMARKS.md, "Node").
 REALTIME_BUDGET = 0.9
+# With its fusion, realtime may end at its smallest scale above that budget; above SGBM's time itself it
+# drops the fusion instead (the profile's promise before its accuracy): pick_realtime_setting.
+REALTIME_LIMIT = 1.0
 _TABLE: dict[str, dict[str, Any]] = {
     "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range", "fuse_sgbm": True,
                  "fuse_bm": False, "fuse_sgbm_config": None},
@@ -172,3 +177,16 @@ def pick_realtime_scale(run_network: Callable[[float], Any], run_sgbm: Callable[
             break
     chosen = s if ratios[s] <= budget else scales[-1]
     return chosen, {"sgbm_s": statistics.median(sgbm_times), "network_s": timings, "ratio": ratios}
+
+
+def pick_realtime_setting(run: Callable[[float, bool], Any], run_sgbm: Callable[[], Any], fused: bool,
+                          limit: float = REALTIME_LIMIT, **kwargs: Any) -> tuple[float, bool, dict[str, Any]]:
+    """:func:`pick_realtime_scale` of ``run(scale, fused)`` (``fused``: with the profile's fusion of
+    classical matches); where even the smallest scale with the fusion takes more than ``limit``
+    times SGBM's time, the same without it. Returns (scale, fused, timings; with the fusion dropped,
+    the timings with it under "fused")."""
+    scale, timing = pick_realtime_scale(lambda s: run(s, fused), run_sgbm, **kwargs)
+    if not fused or timing["ratio"][scale] <= limit:
+        return scale, fused, timing
+    plain_scale, plain = pick_realtime_scale(lambda s: run(s, False), run_sgbm, **kwargs)
+    return plain_scale, False, {**plain, "fused": timing}

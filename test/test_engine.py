@@ -289,8 +289,28 @@ def test_calibrate_scale_picks_a_realtime_scale_and_keeps_it(fast_model):
     engine = StereoEngine(fast_model, occlusion="none")
     scale, timing = engine.calibrate_scale(left, right, runs=1)
     assert scale in REALTIME_SCALES and engine.scale == scale
-    assert timing["sgbm_s"] > 0 and scale in timing["network_s"]
+    assert timing["sgbm_s"] > 0 and scale in timing["network_s"] and not timing["fusion_dropped"]
     assert engine.infer(left, right).disparity.shape == (48, 96)
+
+
+def test_calibrate_scale_drops_a_fusion_slower_than_sgbm_at_every_scale(fast_model, monkeypatch):
+    import cot_stereo_ros.confident as confident
+
+    left = np.random.default_rng(1).integers(0, 255, (48, 96, 3), np.uint8)
+    right = np.roll(left, -3, axis=1)
+    real = confident.proxy_labels
+
+    def slow_labels(*a, **k):  # a fusion far slower than SGBM on this frame
+        import time
+        time.sleep(0.05)
+        return real(*a, **k)
+
+    monkeypatch.setattr(confident, "proxy_labels", slow_labels)
+    engine = StereoEngine(fast_model, occlusion="none", fuse_sgbm=True, sgbm_select={"enabled": False},
+                          planes={"enabled": False})
+    scale, timing = engine.calibrate_scale(left, right, runs=1)
+    assert timing["fusion_dropped"] and not engine.fuse_sgbm and timing["fused"]["ratio"][0.5] > 1.0
+    assert engine.scale == scale
 
 
 NO_PLANES = {"enabled": False}  # the fusion's steps before the plane completion (test_planes.py has that one)

@@ -6,7 +6,7 @@ import pytest
 
 from cot_stereo_ros.config import config_path
 from cot_stereo_ros.profiles import (PROFILES, REALTIME_FUSION, ProfileError, cpu_has_bf16, fastest_precision,
-                                     pick_realtime_scale, resolve_profile)
+                                     pick_realtime_scale, pick_realtime_setting, resolve_profile)
 
 RT_FUSION = str(config_path(REALTIME_FUSION))
 
@@ -90,6 +90,28 @@ def test_realtime_scale_is_the_largest_that_meets_sgbm():
         clock[0] += 0.004
 
     assert pick_realtime_scale(slow, lambda: None, runs=1, timer=lambda: clock[0])[0] == 0.5  # none meets SGBM
+
+
+def test_realtime_keeps_its_fusion_at_the_smallest_scale_unless_slower_than_sgbm():
+    """Virtual clock: the fusion costs a fixed amount on top of the network's scale-dependent cost."""
+    clock = [0.0]
+    cost = {1.0: 0.012, 0.9: 0.010, 0.8: 0.008, 0.75: 0.007, 0.7: 0.006, 0.6: 0.005, 0.5: 0.004}
+
+    def sgbm():
+        clock[0] += 0.010
+
+    def run_with(fusion_cost):
+        def run(s, fused):
+            clock[0] += cost[s] + (fusion_cost if fused else 0.0)
+        return run
+
+    scale, fused, timing = pick_realtime_setting(run_with(0.0035), sgbm, True, runs=1, rounds=1, timer=lambda: clock[0])
+    assert (scale, fused) == (0.6, True) and timing["ratio"][0.6] == pytest.approx(0.85)
+    scale, fused, timing = pick_realtime_setting(run_with(0.0055), sgbm, True, runs=1, rounds=1, timer=lambda: clock[0])
+    assert (scale, fused) == (0.5, True) and timing["ratio"][0.5] == pytest.approx(0.95)  # over the budget, under SGBM
+    scale, fused, timing = pick_realtime_setting(run_with(0.0065), sgbm, True, runs=1, rounds=1, timer=lambda: clock[0])
+    assert (scale, fused) == (0.8, False) and timing["fused"]["ratio"][0.5] == pytest.approx(1.05)  # slower: dropped
+    assert pick_realtime_setting(run_with(0.5), sgbm, False, runs=1, rounds=1, timer=lambda: clock[0])[:2] == (0.8, False)
 
 
 def test_realtime_scale_is_not_fooled_by_one_fast_moment_of_sgbm():

@@ -588,7 +588,9 @@ class DisparityNode(Node):
             self.get_logger().info(
                 f"profile realtime: scale {scale:g} on {left.shape[1]}x{left.shape[0]} frames (one view "
                 f"{1e3 * timing['network_s'][scale]:.0f} ms vs SGBM {1e3 * timing['sgbm_s']:.0f} ms, ratio "
-                f"{timing['ratio'][scale]:.2f}: medians of alternating blocks on this CPU)")
+                f"{timing['ratio'][scale]:.2f}: medians of alternating blocks on this CPU)" +
+                ("; the classical matches' fusion switched off: with it even the smallest scale took longer "
+                 "than SGBM" if timing.get("fusion_dropped") else ""))
         need_occ = "occlusion" in wanted or settings.options.mask_occluded
         t0 = time.monotonic()
         if self._engine_takes_occlusion:
