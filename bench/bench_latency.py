@@ -20,6 +20,8 @@ Usage:
                                                                 # the engine's inference scale (speed knob)
     .venv/bin/python bench/bench_latency.py --backbones fast --backends torch --scales 0.6 0.7 \
         --only "profile realtime" "@ scale [0-9.]+$"            # the realtime profile, with and without its fusion
+    .venv/bin/python bench/bench_latency.py --backbones fast --backends torch --scales 0.8 \
+        --only "profile balanced" "left-right fill( \+ StereoBM fusion)?$"  # balanced, its fusion, StereoBM's, none
 """
 from __future__ import annotations
 
@@ -150,8 +152,11 @@ def _configs(args) -> list[tuple[str, dict]]:
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                            "fuse_bm": True, **sc, **pc}))  # one view + StereoBM fusion
                         out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "fuse": True,
-                                           "fusion": _realtime_fusion(), "realtime_fusion": True,
+                                           "fusion": _profile_fusion("realtime"), "profile_fusion": "realtime",
                                            **sc, **pc}))  # profile realtime: one view + half-resolution SGBM
+                        out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch", "occlusion": True,
+                                           "fill": True, "fuse": True, "fusion": _profile_fusion("balanced"),
+                                           "profile_fusion": "balanced", **sc, **pc}))  # profile balanced
                         for fo in args.fusion_options:  # other confidence tests for the fusion
                             out.append((size, {"kind": "model", "backbone": backbone, "backend": "torch",
                                                "occlusion": True, "fill": True, "fuse": True,
@@ -161,12 +166,11 @@ def _configs(args) -> list[tuple[str, dict]]:
     return out
 
 
-def _realtime_fusion() -> dict:
-    """The realtime profile's fuse_sgbm_config (config/fusion_realtime.yaml) as the worker's ``fusion``."""
+def _profile_fusion(profile: str) -> dict:
+    """A profile's shipped fuse_sgbm_config (config/fusion_PROFILE.yaml) as the worker's ``fusion``."""
     from cot_stereo_ros.config import config_path, load_yaml
-    from cot_stereo_ros.profiles import REALTIME_FUSION
 
-    return dict(load_yaml(config_path(REALTIME_FUSION)))
+    return dict(load_yaml(config_path(f"fusion_{profile}.yaml")))
 
 
 def _name(cfg: dict) -> str:
@@ -178,7 +182,7 @@ def _name(cfg: dict) -> str:
     scale += f" {cfg['precision']}" if cfg.get("precision") else ""
     extra = ((" + occlusion (2-view pass)" if cfg.get("occlusion") else "") + (" + left-right fill" if cfg.get("fill") else "")
              + (" + SGBM fusion" if cfg.get("fuse") else "") + (" + StereoBM fusion" if cfg.get("fuse_bm") else "")
-             + (" (profile realtime's: half resolution)" if cfg.get("realtime_fusion") else
+             + (f" (profile {cfg['profile_fusion']}'s: half resolution)" if cfg.get("profile_fusion") else
                 " " + json.dumps(cfg["fusion"], separators=(",", ":")) if cfg.get("fusion") else ""))
     if cfg.get("options"):
         extra += " " + json.dumps(cfg["options"], separators=(",", ":"))

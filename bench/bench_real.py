@@ -17,14 +17,15 @@ with the proxy section's ``edge_margin`` 0: SGBM's matches kept on the near side
 StereoBM's confident matches where SGBM is not confident: ``fuse_sgbm`` and ``fuse_bm``),
 ``nofuse`` (the same without the fusion), ``network`` (the left view's estimate alone),
 ``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has it, else
-fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8, StereoBM's
-confident matches fused),
+fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8, SGBM's
+confident matches on the views at half size fused, config/fusion_balanced.yaml), ``balanced_bm``
+(the same with StereoBM's confident matches instead: the profile before),
 ``node@S`` and ``network@S`` (those two with the network at inference scale S, e.g. 1.5:
 upsampled views), ``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU:
 one view, SGBM's confident matches at half resolution fused, config/fusion_realtime.yaml;
 ``network@S`` is the profile without its fusion), ``realtime_bm@S``
-(the profile with StereoBM's confident matches fused instead), ``balanced_nobm`` (balanced without its
-StereoBM fusion), ``int8`` (the
+(the profile with StereoBM's confident matches fused instead), ``balanced_nobm`` (balanced without
+any fusion), ``int8`` (the
 left view alone through ONNX Runtime int8, ``cot_stereo_ros.quantize``; not in the default set:
 each image size is quantised once, about half a minute), ``sgbm``
 (``baselines.sgbm_disparity``, KITTI-filled by the metrics; the bar every ratio is taken against:
@@ -59,7 +60,7 @@ from cot_stereo_ros.evaluate import json_safe
 GROUPS = ("kitti2012", "eth3d", "middlebury2014Q", "motorcycle")
 CONFIGS = ("node", "node_nosel", "node_noplanes", "node_noedge", "node_bm", "nofuse", "network", "realtime", "sgbm",
            "sgbm_padded",
-           "int8", "balanced", "balanced_nobm", "realtime@SCALE", "realtime_bm@SCALE")
+           "int8", "balanced", "balanced_bm", "balanced_nobm", "realtime@SCALE", "realtime_bm@SCALE")
 REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
@@ -112,11 +113,12 @@ def make_runners(configs: list[str], checkpoints: dict[str, str | None],
                 eng = StereoEngine(ckpt, fill_inconsistent=True)
             elif cfg == "network":
                 eng = StereoEngine(ckpt, occlusion="none")
-            elif cfg == "balanced":  # profile balanced: both views and the fill at 0.8, StereoBM's confident matches
-                eng = StereoEngine(ckpt, fill_inconsistent=True, scale=0.8, precision=fastest_precision("cpu")[0],
-                                   fuse_bm=True)
-            elif cfg == "balanced_nobm":  # the same without the StereoBM fusion (the profile before it)
-                eng = StereoEngine(ckpt, fill_inconsistent=True, scale=0.8, precision=fastest_precision("cpu")[0])
+            elif cfg == "balanced":  # profile balanced: both views and the fill at 0.8, half-size SGBM's matches
+                eng = _profile_engine(ckpt, "balanced")
+            elif cfg == "balanced_bm":  # the same with StereoBM's matches instead (the profile before)
+                eng = _profile_engine(ckpt, "balanced", fuse_bm=True)
+            elif cfg == "balanced_nobm":  # the same without any fusion (the profile before StereoBM's)
+                eng = _profile_engine(ckpt, "balanced", fuse_sgbm=False)
             elif cfg.startswith("node@"):  # the node's defaults with the network at another scale
                 eng = StereoEngine(ckpt, fill_inconsistent=True, fuse_sgbm=True, scale=float(cfg[5:]), **fusion)
             elif cfg.startswith("network@"):

@@ -6,7 +6,7 @@ passed at start-up, a CLI flag) overrides the profile's value:
 | profile | scale | precision | fill_inconsistent | occlusion | fuse_sgbm | fuse_bm | fuse_sgbm_config |
 |---|---|---|---|---|---|---|---|
 | ``accurate`` (the defaults) | 1.0 | auto | true | range | true | false | (the shipped fusion) |
-| ``balanced`` | 0.8 | fastest | true | range | false | true | |
+| ``balanced`` | 0.8 | fastest | true | range | true | false | ``config/fusion_balanced.yaml`` |
 | ``realtime`` | auto | fastest | false | none | true | false | ``config/fusion_realtime.yaml`` |
 
 - *fastest* precision: fp16 on CUDA, bf16 on a CPU with native bfloat16 (AVX512-BF16 / AMX:
@@ -26,8 +26,11 @@ passed at start-up, a CLI flag) overrides the profile's value:
   the proxy tests but the mirrored left-right check) in the network's place; no census choice,
   no planes. At the lower network scale it leaves, the fused output is better on every real group
   and worse on the synthetic scenes (docs/EXPERIMENTS.md, "SGBM at half resolution in realtime").
-- ``fuse_bm`` (balanced): the same with OpenCV StereoBM's (one run, about a third of SGBM's
-  time).
+- ``fuse_sgbm`` in balanced, with :data:`BALANCED_FUSION`: SGBM on the colour views at half
+  resolution and on the mirrored pair (the left-right check), its confident matches in the
+  network's place, then the fill; no census choice, no planes (docs/EXPERIMENTS.md, "SGBM at half
+  resolution in balanced"; OpenCV StereoBM's matches, ``fuse_bm``, before).
+- ``fuse_bm``: the same with OpenCV StereoBM's (one run, about a third of SGBM's time).
 
 The CPU capability check is injectable (``bf16=``) so tests cover machines with and without it.
 """
@@ -42,6 +45,7 @@ from typing import Any, Callable, Iterable, Mapping
 PROFILES = ("accurate", "balanced", "realtime")
 KEYS = ("scale", "precision", "fill_inconsistent", "occlusion", "fuse_sgbm", "fuse_bm", "fuse_sgbm_config")
 REALTIME_FUSION = "fusion_realtime.yaml"  # the realtime profile's fuse_sgbm_config, shipped in config/
+BALANCED_FUSION = "fusion_balanced.yaml"  # the balanced profile's
 REALTIME_SCALES = (1.0, 0.9, 0.8, 0.75, 0.7, 0.6, 0.5)
 # The one-view pass may take this share of SGBM's time at start-up: a margin for the host's noise, which
 # moved the start-up ratio by 10-25 % against bench_latency's multi-round figure (docs/BENCHMARKS.md, "Node").
@@ -53,7 +57,7 @@ _TABLE: dict[str, dict[str, Any]] = {
     "accurate": {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range", "fuse_sgbm": True,
                  "fuse_bm": False, "fuse_sgbm_config": None},
     "balanced": {"scale": 0.8, "precision": "fastest", "fill_inconsistent": True, "occlusion": "range",
-                 "fuse_sgbm": False, "fuse_bm": True, "fuse_sgbm_config": None},
+                 "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": BALANCED_FUSION},
     "realtime": {"scale": "auto", "precision": "fastest", "fill_inconsistent": False, "occlusion": "none",
                  "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": REALTIME_FUSION},
 }
@@ -130,10 +134,10 @@ def resolve_profile(profile: str, explicit: Mapping[str, Any] | None = None, dev
             reasons.append(f"{other} false: {on} given")
     if settings["precision"] == "fastest":  # only when given as such
         settings["precision"] = fastest_precision(device, bf16)[0]
-    if settings["fuse_sgbm_config"] == REALTIME_FUSION and "fuse_sgbm_config" not in given:
-        from .config import config_path
+    if settings["fuse_sgbm_config"] in (REALTIME_FUSION, BALANCED_FUSION) and "fuse_sgbm_config" not in given:
+        from .config import config_path  # a shipped file: its path in this installation
 
-        settings["fuse_sgbm_config"] = str(config_path(REALTIME_FUSION))
+        settings["fuse_sgbm_config"] = str(config_path(settings["fuse_sgbm_config"]))
     return Resolved(profile, settings, reasons)
 
 

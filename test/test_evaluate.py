@@ -154,9 +154,11 @@ def test_profiles_score_what_the_node_would_publish(folder, tmp_path):
     acc = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, profile="accurate")
     assert acc["fill_inconsistent"] and acc["scale"] == 1.0 and acc["fuse_sgbm"] and not acc["fuse_bm"]
     bal = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, profile="balanced")
-    assert bal["fuse_bm"] and not bal["fuse_sgbm"] and bal["scale"] == 0.8
-    off = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, profile="balanced", fuse_bm=False)
-    assert not off["fuse_bm"]
+    assert bal["fuse_sgbm"] and not bal["fuse_bm"] and bal["scale"] == 0.8
+    assert bal["fuse_sgbm_config"]["fusion"]["resolution"] == 0.5
+    off = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, profile="balanced",
+                   fuse_sgbm=False)
+    assert not off["fuse_sgbm"] and not off["fuse_bm"]
     with pytest.raises(ValueError, match="accurate, balanced, realtime"):
         evaluate(folder, ["model"], checkpoint=ckpt, log=lambda s: None, profile="quick")
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import pytest
 
 from cot_stereo_ros.config import config_path
-from cot_stereo_ros.profiles import (PROFILES, REALTIME_FUSION, ProfileError, cpu_has_bf16, fastest_precision,
+from cot_stereo_ros.profiles import (BALANCED_FUSION, PROFILES, REALTIME_FUSION, ProfileError, cpu_has_bf16,
+                                     fastest_precision,
                                      pick_realtime_scale, pick_realtime_setting, resolve_profile)
 
 RT_FUSION = str(config_path(REALTIME_FUSION))
+BAL_FUSION = str(config_path(BALANCED_FUSION))
 
 DOC = {  # the table of cot_stereo_ros/profiles.py and the README
     ("accurate", False): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
@@ -16,9 +18,9 @@ DOC = {  # the table of cot_stereo_ros/profiles.py and the README
     ("accurate", True): {"scale": 1.0, "precision": "auto", "fill_inconsistent": True, "occlusion": "range",
                          "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": None},
     ("balanced", False): {"scale": 0.8, "precision": "fp32", "fill_inconsistent": True, "occlusion": "range",
-                          "fuse_sgbm": False, "fuse_bm": True, "fuse_sgbm_config": None},
+                          "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": BAL_FUSION},
     ("balanced", True): {"scale": 0.8, "precision": "bf16", "fill_inconsistent": True, "occlusion": "range",
-                         "fuse_sgbm": False, "fuse_bm": True, "fuse_sgbm_config": None},
+                         "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": BAL_FUSION},
     ("realtime", False): {"scale": "auto", "precision": "fp32", "fill_inconsistent": False, "occlusion": "none",
                           "fuse_sgbm": True, "fuse_bm": False, "fuse_sgbm_config": RT_FUSION},
     ("realtime", True): {"scale": "auto", "precision": "bf16", "fill_inconsistent": False, "occlusion": "none",
@@ -47,8 +49,8 @@ def test_explicit_settings_override_the_profile():
 
 
 def test_an_explicit_matcher_replaces_the_profiles():
-    r = resolve_profile("balanced", {"fuse_sgbm": True})  # SGBM asked for: the profile's StereoBM gives way
-    assert r.settings["fuse_sgbm"] and not r.settings["fuse_bm"] and any("fuse_bm false" in x for x in r.reasons)
+    r = resolve_profile("balanced", {"fuse_bm": True})  # StereoBM asked for: the profile's SGBM gives way
+    assert r.settings["fuse_bm"] and not r.settings["fuse_sgbm"] and any("fuse_sgbm false" in x for x in r.reasons)
     r = resolve_profile("accurate", {"fuse_bm": True})
     assert r.settings["fuse_bm"] and not r.settings["fuse_sgbm"]
     r = resolve_profile("accurate", {"fuse_bm": True, "fuse_sgbm": True})  # both given: both (SGBM first)
@@ -220,7 +222,7 @@ def test_node_realtime_profile_fuses_sgbm_at_half_resolution_without_the_slow_st
         node.destroy_node()
 
 
-def test_node_balanced_profile_fuses_stereobm_and_an_explicit_matcher_replaces_it(ros_context):
+def test_node_balanced_profile_fuses_half_size_sgbm_and_an_explicit_matcher_replaces_it(ros_context):
     pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
 
@@ -228,14 +230,16 @@ def test_node_balanced_profile_fuses_stereobm_and_an_explicit_matcher_replaces_i
 
     node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("profile", value="balanced")])
     try:
-        assert node.engine.fuse_bm and not node.engine.fuse_sgbm
-        assert "fuse_bm true" in node.summary() and "StereoBM matches fused" in node.summary()
+        e = node.engine
+        assert e.fuse_sgbm and not e.fuse_bm and e.fusion.resolution == 0.5 and e.fusion.lr_tolerance == 1.0
+        assert not e.selection.enabled and not e.plane_completion and e.fill_inconsistent
+        assert "fuse_sgbm true" in node.summary() and "at 0.5 resolution" in node.summary()
     finally:
         node.destroy_node()
     node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("profile", value="balanced"),
-                                                                   Parameter("fuse_sgbm", value=True)])
+                                                                   Parameter("fuse_bm", value=True)])
     try:
-        assert node.engine.fuse_sgbm and not node.engine.fuse_bm
+        assert node.engine.fuse_bm and not node.engine.fuse_sgbm and "StereoBM matches fused" in node.summary()
     finally:
         node.destroy_node()
     node = DisparityNode(context=ros_context, parameter_overrides=[Parameter("fuse_sgbm", value=True),
