@@ -421,7 +421,9 @@ def test_fusion_on_images_too_small_for_the_matchers_keeps_the_network(shape):
     rng = np.random.default_rng(1)
     left, right = (rng.integers(0, 255, (*shape, 3), dtype=np.uint8) for _ in range(2))
     plain = StereoEngine(_Const(), occlusion="none").infer(left, right).disparity
-    for opts in ({"fuse_sgbm": True}, {"fuse_bm": True}):
+    half = {"fuse_sgbm": True, "fusion": {"resolution": 0.5, "grey": True, "lr_tolerance": 0.0},
+            "sgbm_select": {"enabled": False}, "planes": {"enabled": False}}  # the realtime profile's: smaller still
+    for opts in ({"fuse_sgbm": True}, {"fuse_bm": True}, half):
         np.testing.assert_array_equal(StereoEngine(_Const(), occlusion="none", **opts).infer(left, right).disparity, plain)
 
 
