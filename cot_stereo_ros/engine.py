@@ -418,8 +418,13 @@ class StereoEngine:
             self.infer(left, right, occlusion=False)
 
         grey_left, grey_right = grey(left), grey(right)
-        scale, fused, timing = pick_realtime_setting(network, lambda: sgbm_disparity(grey_left, grey_right),
-                                                     any(matchers), runs=runs)
+        before = self.scale
+        try:
+            scale, fused, timing = pick_realtime_setting(network, lambda: sgbm_disparity(grey_left, grey_right),
+                                                         any(matchers), runs=runs)
+        except BaseException:  # bad input: the engine stays as it was
+            self.scale, (self.fuse_sgbm, self.fuse_bm) = before, matchers
+            raise
         self.scale = float(scale)
         self.fuse_sgbm, self.fuse_bm = matchers if fused else (False, False)
         timing["fusion_dropped"] = any(matchers) and not fused

@@ -312,6 +312,11 @@ def test_calibrate_scale_drops_a_fusion_slower_than_sgbm_at_every_scale(fast_mod
     assert timing["fusion_dropped"] and not engine.fuse_sgbm and timing["fused"]["ratio"][0.5] > 1.0
     assert engine.scale == scale
 
+    fused = StereoEngine(fast_model, occlusion="none", fuse_sgbm=True)
+    with pytest.raises(ValueError):  # bad input: the engine stays as it was
+        fused.calibrate_scale(left.astype(np.float32), right.astype(np.float32), runs=1)
+    assert fused.scale == 1.0 and fused.fuse_sgbm
+
 
 NO_PLANES = {"enabled": False}  # the fusion's steps before the plane completion (test_planes.py has that one)
 
