@@ -16,9 +16,10 @@ choice), ``node_noplanes`` (the same without the plane completion), ``node_noedg
 with the proxy section's ``edge_margin`` 0: SGBM's matches kept on the near side of depth edges), ``node_bm`` (the same with
 StereoBM's confident matches where SGBM is not confident: ``fuse_sgbm`` and ``fuse_bm``),
 ``nofuse`` (the same without the fusion), ``network`` (the left view's estimate alone),
-``realtime`` (the README's real-time recipe: scale 0.8, one view, bf16 where the CPU has it, else
-fp32), ``balanced`` (the balanced profile: both views and the fill at scale 0.8, SGBM's
-confident matches on the views at half size fused, config/fusion_balanced.yaml), ``balanced_bm``
+``realtime`` (the README's bf16 recipe from before the realtime profile fused SGBM: scale 0.8, one
+view, no fusion, bf16 where the CPU has it, else fp32), ``balanced`` (the balanced profile: both
+views and the fill at scale 0.8, SGBM's confident matches on the views at half size fused,
+config/fusion_balanced.yaml), ``balanced_bm``
 (the same with StereoBM's confident matches instead: the profile before),
 ``node@S`` and ``network@S`` (those two with the network at inference scale S, e.g. 1.5:
 upsampled views), ``realtime@S`` (the realtime profile at scale S, the one it measured on a CPU:
