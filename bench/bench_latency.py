@@ -167,10 +167,11 @@ def _configs(args) -> list[tuple[str, dict]]:
 
 
 def _profile_fusion(profile: str) -> dict:
-    """A profile's shipped fuse_sgbm_config (config/fusion_PROFILE.yaml) as the worker's ``fusion``."""
-    from cot_stereo_ros.config import config_path, load_yaml
+    """A profile's shipped fuse_sgbm_config as the worker's ``fusion``."""
+    from cot_stereo_ros.config import load_yaml
+    from cot_stereo_ros.profiles import resolve_profile
 
-    return dict(load_yaml(config_path(f"fusion_{profile}.yaml")))
+    return dict(load_yaml(resolve_profile(profile).settings["fuse_sgbm_config"]))
 
 
 def _name(cfg: dict) -> str:

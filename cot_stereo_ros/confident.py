@@ -218,8 +218,7 @@ def sgbm_match(left: np.ndarray, right: np.ndarray, cfg: ProxyConfig, filtered: 
 
     d = padded_compute(matcher, *views, nd).astype(np.float32) / 16.0
     if f < 1.0:
-        d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
-        d = np.where(d >= 0, d * np.float32(w / small[0]), np.float32(-1.0))
+        d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(w / small[0])
     return np.where(d >= 0, d, np.float32(-1.0)).astype(np.float32, copy=False)
 
 

@@ -21,8 +21,8 @@ passed at start-up, a CLI flag) overrides the profile's value:
   they pass the proxy labels' tests, and its unfiltered match elsewhere where its census cost is
   clearly lower, then the planes of image segments (``StereoEngine(fuse_sgbm=True)``; three SGBM
   runs and a segmentation per pair).
-- ``fuse_sgbm`` in realtime, with :data:`REALTIME_FUSION`: one SGBM run on the views at half
-  resolution (about a third of full SGBM's time), its confident matches (OpenCV's own checks and
+- ``fuse_sgbm`` in realtime, with :data:`REALTIME_FUSION`: one SGBM run on the grey views at half
+  resolution (a fifth to a third of full SGBM's time), its confident matches (OpenCV's own checks and
   the proxy tests but the mirrored left-right check) in the network's place; no census choice,
   no planes. At the lower network scale it leaves, the fused output is better on every real group
   and worse on the synthetic scenes (docs/EXPERIMENTS.md, "SGBM at half resolution in realtime").
