@@ -78,6 +78,13 @@ objects:              # the objects family (FlyingThings3D-like): every object a
   prism_radius: [0.2, 0.5]   # x the extent
   prism_height: [0.4, 1.2]
   plane_sides: [0.4, 1.5]
+  wall_flat_prob: 0.0        # the wall gets a flat, textureless material (light or dark: Middlebury's walls, curtains)
+  wall_flat_brightness: [0.08, 1.0]  # log-uniform multiplier of a flat wall's colour
+  shelves: [0, 0]            # horizontal boards along the wall (shelves, ledges): count per scene
+  shelf_thickness: [0.005, 0.03]   # x the wall's distance
+  shelf_depth: [0.03, 0.25]        # how far a board stands out of the wall, x its distance
+  shelf_width: [0.3, 1.6]          # x the visible half-width of the wall
+  shelf_flat_prob: 0.5             # a board gets a flat, textureless material
 domain: default       # which entry of `domains` is merged over the settings below
 domains:
   default: {}

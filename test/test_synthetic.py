@@ -311,14 +311,20 @@ def test_float32_inwards_bounds_compare_like_the_float64_ones():
 OBJECTS = {"family": "objects"}
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_objects_family_truth_warps_and_occlusion_matches_a_left_right_check(seed):
-    """Every pair of the objects family: the true disparity warps the right image onto the left on
-    non-occluded pixels, and the occlusion mask is what a left-right check of the true disparities says."""
-    s = render_pair(seed, {**_with_noise(2.0), **OBJECTS})
+WALLS = {"family": "objects", "objects": {"wall_flat_prob": 1.0, "shelves": [4, 8]}}
+
+
+@pytest.mark.parametrize("seed,family", [(1, OBJECTS), (2, OBJECTS), (3, WALLS)])
+def test_objects_family_truth_warps_and_occlusion_matches_a_left_right_check(seed, family):
+    """Every pair of the objects family (also with a flat wall and shelves): the true disparity warps
+    the right image onto the left on non-occluded pixels, and the occlusion mask is what a left-right
+    check of the true disparities says."""
+    s = render_pair(seed, {**_with_noise(2.0), **family})
     vis = ~s.occ_left
-    err, wrong = _warp_error(s, s.disp_left)[vis].mean(), _warp_error(s, s.disp_left + 2.0)[vis].mean()
-    assert err < 1.6 * 2.0 and wrong > 2.0 * err, (err, wrong)
+    grey = s.left.astype(np.float32).mean(axis=2)
+    tex = vis & (np.abs(np.gradient(grey, axis=1)) > 4.0)  # a 2 px shift shows only where there is texture
+    err, wrong = _warp_error(s, s.disp_left)[tex].mean(), _warp_error(s, s.disp_left + 2.0)[tex].mean()
+    assert _warp_error(s, s.disp_left)[vis].mean() < 1.6 * 2.0 and wrong > 2.0 * err, (err, wrong)
     assert (s.disp_left > 0).all()  # a wall behind everything: truth on every pixel
     assert s.disp_left.max() > 2 * s.disp_left.min()  # objects well in front of the wall
     h, w = s.disp_left.shape
@@ -342,3 +348,24 @@ def test_objects_family_reaches_close_range_and_is_deterministic():
     assert near > 100  # full-resolution disparities deep into the network's range
     with pytest.raises(ConfigError, match="unknown synthetic family"):
         render_pair(1, {**SMALL, "family": "forest"})
+
+
+def test_flat_wall_and_shelves_leave_other_scenes_unchanged_and_add_boards():
+    """The wall options draw from their own generator: off, a scene is what it was; a flat wall is
+    textureless, and shelves stand nearer than the wall in long horizontal runs."""
+    bare = {**SMALL, "family": "objects", "objects": {"count": [0, 0], "floor_prob": 0.0}}
+    plain = render_pair(7, {**SMALL, **OBJECTS})
+    off = render_pair(7, {**SMALL, "family": "objects", "objects": {"wall_flat_prob": 0.0}})
+    np.testing.assert_array_equal(plain.left, off.left)
+
+    def spread(seed: int, wall_flat_prob: float) -> float:
+        objects = {"count": [0, 0], "floor_prob": 0.0, "wall_flat_prob": wall_flat_prob}
+        return float(render_pair(seed, {**CLEAN, "family": "objects", "objects": objects}).left.std(axis=(0, 1)).max())
+
+    assert max(spread(s, 1.0) for s in range(4)) < 3.0 < max(spread(s, 0.0) for s in range(4))
+    boards = render_pair(7, {**bare, "objects": {**bare["objects"], "shelves": [6, 6]}})
+    wall = render_pair(7, {**bare})
+    nearer = boards.disp_left > wall.disp_left + 0.5
+    assert 0.01 < nearer.mean() < 0.6
+    runs = [np.diff(np.flatnonzero(np.diff(np.r_[0, r.astype(np.int8), 0]))) for r in nearer]
+    assert max(max(r[::2], default=0) for r in runs) > 0.2 * nearer.shape[1]  # a board spans a fifth of a row
