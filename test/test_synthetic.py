@@ -278,6 +278,11 @@ def test_folder_cli(tmp_path, capsys):
     with pytest.raises(ConfigError, match="unknown config key 'nope'"):
         main([str(tmp_path / "f"), "--set", "objects.nope=1"])
     assert not (tmp_path / "f").exists()
+    for bad, says in (("scene.cars=[5, 1]", "lo <= hi"), ("objects.wall_flat_prob=1.5", r"probability in \[0, 1\]"),
+                      ("rig.width=wide", "must be a number")):
+        with pytest.raises(ConfigError, match=says):
+            main([str(tmp_path / "h"), "--set", bad])
+        assert not (tmp_path / "h").exists()
     # --set reaches the generator: a wider rig is rendered wider
     assert main([str(tmp_path / "g"), "--pairs", "1", "--scale", "0.1", "--set", "rig.width=2484"]) == 0
     assert open_folder(tmp_path / "g")[0].left.shape[1] == 2 * r[0].left.shape[1]

@@ -89,7 +89,34 @@ def synthetic_config(cfg: Mapping[str, Any] | None = None, domain: str | None = 
         raise ConfigError(f"unknown synthetic domain {name!r} (known: {', '.join(sorted(domains))})")
     out = merge(base, domains[name] or {})
     out["domain"] = name
+    _check_values(out, _defaults())
     return out
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_values(cfg: Mapping[str, Any], defaults: Mapping[str, Any], path: str = "") -> None:
+    """Where a default is a number or a list of numbers, the setting must be one too; a two-element
+    range must read [lo, hi] with lo <= hi; a ``*_prob`` must lie in [0, 1]. ``ConfigError`` names the key."""
+    for key, default in defaults.items():
+        if key == "domains" or key not in cfg:
+            continue
+        value, name = cfg[key], f"{path}{key}"
+        if isinstance(default, Mapping) and isinstance(value, Mapping):
+            _check_values(value, default, name + ".")
+            continue
+        numeric = _is_number(default) or (isinstance(default, list) and default and all(map(_is_number, default)))
+        if not numeric:
+            continue
+        items = value if isinstance(value, list) else [value]
+        if not items or not all(map(_is_number, items)):
+            raise ConfigError(f"synthetic setting {name} must be a number or a list of numbers, got {value!r}")
+        if isinstance(value, list) and len(value) == 2 and value[0] > value[1]:
+            raise ConfigError(f"synthetic setting {name} is a range [lo, hi] with lo <= hi, got {value!r}")
+        if key.endswith("_prob") and not all(0.0 <= v <= 1.0 for v in items):
+            raise ConfigError(f"synthetic setting {name} is a probability in [0, 1], got {value!r}")
 
 
 def make_rig(cfg: Mapping[str, Any]) -> StereoRig:
