@@ -40,8 +40,12 @@ steps: auto             # optimiser steps; auto: as many as fit in time_budget_s
                         # 5-step calibration run on this machine (printed), between min_steps and max_steps
 time_budget_s: 900      # training time budget (15 min); training also stops when it runs out
 min_steps: 1
-max_steps: 3000         # a cap on what --time-budget allows; 15 min on 2 cores run 600-800 co-teaching steps
+max_steps: 3000         # a cap on what --time-budget allows; 15 min on 2 cores run 330-1250 co-teaching steps
                         # (docs/BENCHMARKS.md, "Adaptation on real images"); with --init scratch give --steps N
+max_passes: 120         # and at most this many passes over each training pair (steps <= max_passes x pairs /
+                        # batch; null: no such cap). On the 11 pairs of a short drive more steps stop paying: 650
+                        # and 1,249 steps both gave KITTI 2012 4.14-4.15, and ETH3D 3.39 against 3.63
+                        # (docs/BENCHMARKS.md, "Adaptation on real images", the step cap); a long drive is not capped
 train:                  # overrides of config/train.yaml (schedule.steps / budget.time_s come from above)
   coteach:              # co-teaching of A and B (swap, dynamic threshold) on L_ph: chosen by experiment, see
     smoothness: false   # docs/EXPERIMENTS.md "Adaptation": from pretrained weights L_sm and L_da (above all

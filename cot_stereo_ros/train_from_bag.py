@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("training budget (the rest: --set train.<config/train.yaml key>=VALUE)")
     g.add_argument("--steps", default=None,
                    help=f"optimiser steps, or 'auto': as many as fit in --time-budget at the speed measured by a "
-                        f"3-step calibration run, between min_steps and max_steps ({D['min_steps']}-{D['max_steps']}) "
+                        f"5-step calibration run, between min_steps and max_steps ({D['min_steps']}-{D['max_steps']}) "
+                        f"and at most max_passes ({D['max_passes']}) passes over each training pair "
                         f"(default: {D['steps']}; config steps)")
     g.add_argument("--time-budget", type=float, default=None,
                    help=f"training time budget in seconds (default: {D['time_budget_s']}; config time_budget_s)")

@@ -85,6 +85,27 @@ def test_auto_steps_fit_the_time_budget(tiny_bag, trained, capsys, tmp_path):
     assert_one_line_error(rc, err, "steps must be a positive integer or 'auto'")
 
 
+def test_auto_steps_stop_at_max_passes_over_the_training_pairs(tiny_bag, trained, capsys, tmp_path):
+    """A budget that would fit many steps on a short drive: the run stops at max_passes passes over its
+    training pairs (6 pairs, batch 2, 1 pass: 3 steps), says so, and does not call itself short of budget."""
+    from cot_stereo_ros.adaptation.offline import step_cap
+
+    assert step_cap({"max_steps": 3000, "max_passes": 120}, 11, 2) == 660
+    assert step_cap({"max_steps": 500, "max_passes": 120}, 11, 2) == 500
+    assert step_cap({"max_steps": 3000, "max_passes": None}, 11, 2) == 3000
+    argv = [str(tiny_bag), "--out", str(tmp_path / "capped"), "--cache", str(trained.parent / "cache"), *FAST]
+    argv[argv.index("--steps") + 1] = "auto"
+    argv += ["--time-budget", "120", "--set", "max_passes=1", "--set", "report.eval_pairs=1"]
+    rc, text, err = run_cli(capsys, train_from_bag.cli, argv)
+    assert rc == 0, err
+    report = json.loads((tmp_path / "capped" / "report.json").read_text())
+    assert report["pairs"]["train"] == 6 and report["total_steps"] == 3, report
+    assert "step cap: 3 steps (1 passes over 6 training pairs" in text + err
+    assert "would fill the budget" not in text + err and "the cap allows 3" in text + err
+    rc, _, err = run_cli(capsys, train_from_bag.cli, argv[:-4] + ["--set", "max_passes=0"])
+    assert_one_line_error(rc, err, "max_passes must be > 0 or null")
+
+
 def test_a_run_far_shorter_than_its_budget_says_so(tiny_bag, trained, capsys, tmp_path, monkeypatch):
     """A calibration on a busy machine plans too few steps: the console names the shortfall."""
     from cot_stereo_ros.adaptation import offline

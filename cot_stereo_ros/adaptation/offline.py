@@ -226,6 +226,21 @@ def proxy_dataset(train_set, tcfg: dict[str, Any], init: Path | None, progress: 
     return ds
 
 
+def step_cap(cfg: dict[str, Any], n_pairs: int, batch: int) -> int:
+    """The most steps ``--steps auto`` may plan: ``max_steps``, and at most ``max_passes`` passes over each
+    of the ``n_pairs`` training pairs (a short recording stops paying long before the budget ends)."""
+    cap = int(cfg["max_steps"])
+    passes = cfg.get("max_passes")
+    if passes is None:
+        return cap
+    if float(passes) <= 0:
+        raise AdaptError(f"max_passes must be > 0 or null, got {passes!r}")
+    by_pairs = max(1, math.ceil(float(passes) * n_pairs / batch))
+    if by_pairs < cap:
+        log.info(f"step cap: {by_pairs} steps ({passes} passes over {n_pairs} training pairs, max_passes)")
+    return min(cap, by_pairs)
+
+
 def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path | None, out: Path,
                budget: float | None) -> tuple[int, float | None]:
     """The number of optimiser steps: given, or (``auto``) what fits in the time budget; and the
@@ -265,9 +280,12 @@ def plan_steps(cfg: dict[str, Any], tcfg: dict[str, Any], train_set, init: Path 
     times = [float(h["step_s"]) for h in res.history if "step_s" in h]
     per_step = measured_step_seconds(times) if times else spent / CALIBRATION_STEPS
     left = max(budget - spent, 0.0)
-    steps = int(min(max(math.floor(0.95 * left / max(per_step, 1e-6)), lo), hi))
+    fit = math.floor(0.95 * left / max(per_step, 1e-6))
+    steps = int(min(max(fit, lo), hi))
+    fits = (f"{fit} steps would fit in the {fmt_time(budget)} budget, the cap allows {steps}" if fit > hi
+            else f"{steps} steps fit in the {fmt_time(budget)} budget")
     log.info(f"calibration: {per_step:.2f} s per step on this machine ({fmt_time(spent)} for {CALIBRATION_STEPS} "
-             f"steps): {steps} steps fit in the {fmt_time(budget)} budget, about {fmt_time(steps * per_step)} of training")
+             f"steps): {fits}, about {fmt_time(steps * per_step)} of training")
     return steps, per_step
 
 
@@ -355,6 +373,7 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
     if len(train_idx) < batch:
         raise AdaptError(f"only {len(train_idx)} training pairs after selection (batch size {batch}): record a longer "
                          "drive, or lower --rate / --min-change / --batch-size")
+    cfg = {**cfg, "max_steps": step_cap(cfg, len(train_idx), batch)}
     log.info(f"pairs: {len(pairs)} ({len(train_idx)} for training, {len(val_idx)} held out: "
              f"{'the last pairs of the folder' if folders else 'the end of the drive'}); "
              f"size {pairs.info.get('image_size')}; extraction {'reused' if reused else fmt_time(t_extract)}")
