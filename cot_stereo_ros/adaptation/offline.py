@@ -376,7 +376,8 @@ def adapt(inputs: Sequence[str | Path], cfg: dict[str, Any], out: str | Path | N
     log.info(f"pairs: {len(pairs)} ({len(train_idx)} for training, {len(val_idx)} held out: "
              f"{'the last pairs of the folder' if folders else 'the end of the drive'}); "
              f"size {pairs.info.get('image_size')}; extraction {'reused' if reused else fmt_time(t_extract)}")
-    cfg = {**cfg, "max_steps": step_cap(cfg, len(train_idx), batch)}
+    if cfg.get("steps", "auto") in (None, "auto"):  # the cap bounds the planned length, not a given --steps
+        cfg = {**cfg, "max_steps": step_cap(cfg, len(train_idx), batch)}
 
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(out)

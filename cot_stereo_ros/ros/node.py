@@ -429,7 +429,7 @@ class DisparityNode(Node):
         p = self._param
         s = self._profile.settings
         options: dict = {}
-        if s["fuse_sgbm_config"]:  # the user's file, or the profile's (realtime); checked even if unused
+        if s["fuse_sgbm_config"]:  # the user's file, or the profile's (balanced, realtime); checked even if unused
             from cot_stereo_ros.confident import fusion_file
 
             try:

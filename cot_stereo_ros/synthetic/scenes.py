@@ -478,14 +478,14 @@ def build_objects_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: S
     wall_mat = b.material(str(rng.choice(["building", "clutter", "floating"])))
     # the wall and shelf options draw from their own generator: scenes without them stay as they were
     wall_rng = np.random.default_rng(int(wall_mat["offset"][1] * 1e6))
-    if wall_rng.random() < float(oc.get("wall_flat_prob", 0.0)):
+    if wall_rng.random() < float(oc["wall_flat_prob"]):
         flat = bank.matching("proc:flat")
         if flat:
-            lo, hi = oc.get("wall_flat_brightness", [1.0, 1.0])
+            lo, hi = oc["wall_flat_brightness"]
             wall_mat = dict(wall_mat, texture=flat[int(wall_rng.integers(len(flat)))],
                             colour=(np.asarray(wall_mat["colour"]) * _loguni(wall_rng, lo, hi)).astype(np.float32))
-    wall_origin = np.array([0.0, 0.0, D]) - U * half_w * 1.3 - V * half_h * 1.3
-    b.add(wall_origin, U, V, (2.6 * half_w, 2.6 * half_h), n, "building", wall_mat)
+    wall_centre = np.array([0.0, 0.0, D])
+    b.add(wall_centre - U * half_w * 1.3 - V * half_h * 1.3, U, V, (2.6 * half_w, 2.6 * half_h), n, "building", wall_mat)
     if rng.random() < float(oc["floor_prob"]):
         y = _uni(rng, oc["floor_depth"])
         b.add([-3 * half_w, y, 0.5], [1.0, 0, 0], [0, 0, 1.0], (6 * half_w, D * 1.5), [0, -1.0, 0], "road")
@@ -523,7 +523,7 @@ def build_objects_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: S
             centre[2] = max(centre[2], z_min + math.hypot(wq, hq) / 2)
             b.add(centre - Up * wq / 2 - Vp * hq / 2, Up, Vp, (wq, hq), nrm, cls, mat,
                   shape=str(rng.choice(["rect", "ellipse"])))
-    _shelves(b, wall_rng, oc, np.array([0.0, 0.0, D]), U, V, n, D, half_w, half_h)
+    _shelves(b, wall_rng, oc, wall_centre, U, V, n, D, half_w, half_h)
     app = cfg["appearance"]
     return World(b.surfaces, np.asarray(app["sky_top"], np.float32), np.asarray(app["sky_horizon"], np.float32),
                  "", 0.0, (b.light * (b.ambient + b.sun_int)).astype(np.float32))
@@ -534,7 +534,7 @@ def _shelves(b: "_Builder", rng: np.random.Generator, oc: Mapping[str, Any], cen
     """Thin horizontal boards standing out of the wall (centre ``centre``, axes U across, V down, normal
     ``n`` towards the cameras): long low-texture edges along the rows, where stereo has least to match."""
     flat = b.bank.matching("proc:flat")
-    for _ in range(_int(rng, oc.get("shelves", [0, 0]))):
+    for _ in range(_int(rng, oc["shelves"])):
         t, depth = D * _uni(rng, oc["shelf_thickness"]), D * _uni(rng, oc["shelf_depth"])
         width = half_w * _uni(rng, oc["shelf_width"])
         mat = b.material(str(rng.choice(["building", "clutter"])))
