@@ -328,8 +328,9 @@ def test_objects_family_truth_warps_and_occlusion_matches_a_left_right_check(see
     vis = ~s.occ_left
     grey = s.left.astype(np.float32).mean(axis=2)
     tex = vis & (np.abs(np.gradient(grey, axis=1)) > 4.0)  # a 2 px shift shows only where there is texture
-    err, wrong = _warp_error(s, s.disp_left)[tex].mean(), _warp_error(s, s.disp_left + 2.0)[tex].mean()
-    assert _warp_error(s, s.disp_left)[vis].mean() < 1.6 * 2.0 and wrong > 2.0 * err, (err, wrong)
+    truth_err = _warp_error(s, s.disp_left)
+    err, wrong = truth_err[tex].mean(), _warp_error(s, s.disp_left + 2.0)[tex].mean()
+    assert truth_err[vis].mean() < 1.6 * 2.0 and wrong > 2.0 * err, (err, wrong)
     assert (s.disp_left > 0).all()  # a wall behind everything: truth on every pixel
     assert s.disp_left.max() > 2 * s.disp_left.min()  # objects well in front of the wall
     h, w = s.disp_left.shape
