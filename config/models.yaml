@@ -9,6 +9,7 @@ fast:
   refine_channels: 16      # 1/4 refinement channels (also predict the convex-upsampling masks)
   refine_radius: 2         # local matching offsets -R..R (1/4 px) around the coarse estimate
   refine_dilations: [1, 2] # one residual block per entry
+  feature_dilations: []    # dilated residual branches on the 1/8 features (more context for matching)
   convex_factor: 2         # convex upsampling from 1/4 by 2 then bilinear x2 (4: convex all the way)
   context_channels: 16     # 1/8 context propagation (fills textureless regions from their surroundings)
   context_dilations: [1, 2, 4, 8]  # one residual block per entry; [] = no context stage

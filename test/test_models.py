@@ -296,6 +296,30 @@ def test_grown_checkpoint_adds_the_volume_context_as_the_identity(tmp_path):
         grown_model(path, channels=[16, 24])  # changes the shape of saved weights
 
 
+def test_grown_checkpoint_adds_feature_branches_as_the_identity(tmp_path):
+    from cot_stereo_ros.models.checkpoint import grown_model
+    from cot_stereo_ros.models.widen import widened
+
+    base = small("fast").eval()
+    path = save_checkpoint(tmp_path / "base.pt", base)
+    grown = grown_model(path, feature_dilations=[2, 4]).eval()
+    assert len(grown.f8) == len(base.f8) + 2 and grown.config["feature_dilations"] == [2, 4]
+    left, right = pair(1, 40, 96)
+    with torch.no_grad():
+        assert torch.equal(grown(left, right), base(left, right))
+    grown.train()
+    grown(left, right).mean().backward()  # the zero second conv receives a gradient: it can learn
+    assert grown.f8[-1].c2.weight.grad.abs().sum() > 0
+    with torch.no_grad():  # once trained (non-zero), the branches change the output
+        for branch in grown.f8[-2:]:
+            branch.c2.weight.normal_(0, 0.1)
+        grown.eval()
+        changed = grown(left, right)
+        assert not torch.allclose(changed, base(left, right))
+        wide = widened(grown, 2, seed=1).eval()  # widening covers the branches
+        assert (wide(left, right) - changed).abs().max() < 0.02
+
+
 def test_widened_network_computes_what_the_trained_one_does():
     from cot_stereo_ros.models.widen import widened
 

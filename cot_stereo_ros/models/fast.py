@@ -4,8 +4,9 @@ CoEx and RAFT-Stereo), built to train from scratch in CPU-hours.
 Pipeline (both views share the feature net and run as one batch, NHWC memory layout):
 
 1. Features: a 4x4 stride-4 "patchify" conv to 1/4 (the input normalisation is folded into its
-   weights) + one 3x3 conv; a stride-2 conv and two residual blocks to 1/8. No normalisation
-   layers: training does not depend on the batch size and train == eval behaviour.
+   weights) + one 3x3 conv; a stride-2 conv and two residual blocks to 1/8 (``feature_dilations``:
+   dilated residual branches after them, zero-initialised). No normalisation layers: training
+   does not depend on the batch size and train == eval behaviour.
 2. Group-wise cosine correlation at 1/8 over ``max_disp / 8`` levels (G groups per level).
 3. Cost aggregation by 2D convolutions SHARED by all disparity levels (levels folded into the
    batch), guided by left-image context, with a small detour to 1/16. Being equivariant in
@@ -57,7 +58,7 @@ import torch.nn.functional as F
 
 from ..warp import warp_right_to_left
 from .base import IMAGENET_MEAN, IMAGENET_STD, StereoModel
-from .layers import ResBlock, conv_act, exact, groupwise_correlation, soft_argmin
+from .layers import ResBlock, ResidualBranch, conv_act, exact, groupwise_correlation, soft_argmin
 from .registry import register
 
 
@@ -90,15 +91,18 @@ class FastStereo(StereoModel):
                  agg_channels: Sequence[int] = (16, 16), match_channels: int = 16,
                  refine_channels: int = 16, refine_radius: int = 2,
                  refine_dilations: Sequence[int] = (1, 2), convex_factor: int = 2,
+                 feature_dilations: Sequence[int] = (),
                  context_channels: int = 16, context_dilations: Sequence[int] = (),
                  volume_context_channels: int = 0, volume_context_dilations: Sequence[int] = (1, 2, 4, 8),
                  mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
         channels, agg_channels, refine_dilations = list(channels), list(agg_channels), list(refine_dilations)
+        feature_dilations = list(feature_dilations)
         context_dilations, volume_context_dilations = list(context_dilations), list(volume_context_dilations)
         super().__init__(dict(max_disp=max_disp, channels=channels, groups=groups, agg_channels=agg_channels,
                               match_channels=match_channels, refine_channels=refine_channels,
                               refine_radius=refine_radius, refine_dilations=refine_dilations,
-                              convex_factor=convex_factor, context_channels=context_channels,
+                              convex_factor=convex_factor, feature_dilations=feature_dilations,
+                              context_channels=context_channels,
                               context_dilations=context_dilations,
                               volume_context_channels=volume_context_channels,
                               volume_context_dilations=volume_context_dilations, mean=list(mean), std=list(std)),
@@ -119,7 +123,10 @@ class FastStereo(StereoModel):
         # 1. features
         self.patch = nn.Conv2d(3, c4, 4, 4)
         self.f4 = conv_act(c4, c4)
-        self.f8 = nn.Sequential(conv_act(c4, c8, 3, 2), ResBlock(c8), ResBlock(c8))
+        # (feature_dilations: dilated residual branches after them, for matching features with more
+        # context; zero-initialised, so weights trained without them load unchanged)
+        self.f8 = nn.Sequential(conv_act(c4, c8, 3, 2), ResBlock(c8), ResBlock(c8),
+                                *[ResidualBranch(c8, d) for d in feature_dilations])
         self.match8 = nn.Conv2d(c8, c8, 1)
         self.match4 = nn.Conv2d(c4, match_channels, 1)
         # 2-3. level-shared aggregation: conv(cat(volume, context)) split into a per-level part

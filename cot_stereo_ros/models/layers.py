@@ -27,6 +27,22 @@ class ResBlock(nn.Module):
         return self.act(x + self.c2(self.act(self.c1(x))))
 
 
+class ResidualBranch(nn.Module):
+    """x + conv(act(conv(x))) with the second conv zero-initialised: it starts as the identity, so a
+    trained network grown by it computes what it did and training continues from there."""
+
+    def __init__(self, ch: int, dilation: int = 1, slope: float = 0.2) -> None:
+        super().__init__()
+        self.c1 = nn.Conv2d(ch, ch, 3, 1, dilation, dilation=dilation)
+        self.c2 = nn.Conv2d(ch, ch, 3, 1, dilation, dilation=dilation)
+        nn.init.zeros_(self.c2.weight)
+        nn.init.zeros_(self.c2.bias)
+        self.act = nn.LeakyReLU(slope)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.c2(self.act(self.c1(x)))
+
+
 def groupwise_correlation(fl: torch.Tensor, fr: torch.Tensor, levels: int, groups: int) -> torch.Tensor:
     """BxCxHxW features -> (B*D)xGxHxW group-wise correlation (GwcNet): channel groups' dot products.
 

@@ -46,7 +46,8 @@ def _fast_dims(cfg: dict[str, Any]) -> list[_Dim]:
     a8, a16 = cfg["agg_channels"]
     rc, cc, vc = cfg["refine_channels"], cfg["context_channels"], cfg.get("volume_context_channels", 0)
     dims = [_Dim(c4, ["patch"], [("f4.0", 0)])]
-    w8, r8 = _res_chain("f8", 2, c8, dims, first=1)  # f8.0 is the strided conv
+    # f8.0 is the strided conv; then two ResBlocks and the residual branches of feature_dilations
+    w8, r8 = _res_chain("f8", 2 + len(cfg.get("feature_dilations", [])), c8, dims, first=1)
     x8_readers = r8 + [("match8", 0), ("agg_ctx", 0)]
     if cfg["context_dilations"]:
         x8_readers.append(("ctx_in", 0))
