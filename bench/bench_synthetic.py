@@ -74,7 +74,7 @@ def stages(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
     c = S.synthetic_config(cfg, domain)
     rig = S.make_rig(c)
     bank = texture_bank(int(c["texture_size"]))
-    atlas = texture_atlas(bank.size)
+    atlas = texture_atlas(bank)
     acc: dict[str, float] = {}
 
     def tick(k: str, t: float) -> float:

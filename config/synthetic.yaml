@@ -11,6 +11,7 @@ rig:
 render_scale: 1.0     # render at this fraction of the rig resolution (f, cx, cy, size scale; baseline not)
 max_disparity: 160.0  # at render_scale 1: nothing is placed nearer than f * baseline / max_disparity
 texture_size: 256     # procedural tile size (photos keep up to twice this)
+photo_dirs: []        # folders of photographs whose square crops join the photo textures (e.g. a drive's frames)
 lod_bias: 0.25        # mip level bias (> 0 slightly blurrier, less aliasing between views)
 threads: 2            # render the two views in parallel threads (1: sequential)
 camera:

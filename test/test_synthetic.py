@@ -375,3 +375,35 @@ def test_flat_wall_and_shelves_leave_other_scenes_unchanged_and_add_boards():
     assert 0.01 < nearer.mean() < 0.6
     runs = [np.diff(np.flatnonzero(np.diff(np.r_[0, r.astype(np.int8), 0]))) for r in nearer]
     assert max(max(r[::2], default=0) for r in runs) > 0.2 * nearer.shape[1]  # a board spans a fifth of a row
+
+
+def test_photo_folder_crops_join_the_photo_textures_and_keep_the_truth(tmp_path):
+    """Square crops of a folder's images become photo textures (a 3:1 image gives three); a scene
+    drawing them still has exact truth; a folder with no image is refused."""
+    import cv2
+
+    from cot_stereo_ros.synthetic.textures import photo_crops, texture_bank
+
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "wide.png"), rng.integers(0, 255, (40, 120, 3), dtype=np.uint8))
+    cv2.imwrite(str(folder / "square.jpg"), rng.integers(0, 255, (50, 50, 3), dtype=np.uint8))
+    (folder / "notes.txt").write_text("not an image")
+    crops = photo_crops(folder, 32)
+    assert sorted(crops) == ["frames/square#0", "frames/wide#0", "frames/wide#1", "frames/wide#2"]
+    assert all(c.shape == (32, 32, 3) and c.dtype == np.float32 for c in crops.values())
+    assert not np.allclose(crops["frames/wide#0"], crops["frames/wide#2"])  # spread along the row
+    bank = texture_bank(64, [str(folder)])
+    photos = bank.matching("photo")
+    assert {f"photo:{n}" for n in crops} <= set(photos) and len(photos) > len(texture_bank(64).matching("photo"))
+    cfg = {**_with_noise(2.0), "family": "objects", "photo_dirs": [str(folder)], "appearance": {"photo_prob": 1.0}}
+    s = render_pair(4, cfg)
+    vis = ~s.occ_left
+    assert _warp_error(s, s.disp_left)[vis].mean() < 1.6 * 2.0
+    assert not np.array_equal(s.left, render_pair(4, {**cfg, "photo_dirs": []}).left)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no readable image"):
+        photo_crops(tmp_path / "empty", 32)
+    with pytest.raises(ValueError, match="no such directory"):
+        photo_crops(tmp_path / "missing", 32)

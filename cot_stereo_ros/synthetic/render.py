@@ -754,7 +754,7 @@ def render_views(world: World, rig: StereoRig, R_cw: np.ndarray, C: np.ndarray, 
     a worker thread when ``threads`` > 1 (numpy and OpenCV release the GIL), then the occlusion."""
     B = rig.baseline
     layers = _cull(_to_camera(world, R_cw.T, C, time_s), B)
-    atlas = texture_atlas(bank.size)
+    atlas = texture_atlas(bank)
 
     def view(cam_x: float, k: int):
         forms = _view_forms(layers, cam_x, rig)

@@ -252,7 +252,7 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
                 bank: TextureBank | None = None) -> tuple[World, float]:
     """A street scene (surfaces in world coordinates; the left camera starts at the origin looking
     along +z, x right, y down) and the camera height. ``length``: extra road for a drive."""
-    bank = bank or texture_bank(int(cfg["texture_size"]))
+    bank = bank or texture_bank(int(cfg["texture_size"]), cfg.get("photo_dirs") or ())
     sc, cam, sh = cfg["scene"], cfg["camera"], cfg["shapes"]
     b = _Builder(rng, cfg, bank)
     h = _uni(rng, cam["height"])
@@ -463,7 +463,7 @@ def build_objects_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: S
     """A Scene Flow-like scene: random boxes, thin rods, prisms and slanted planes at random poses
     and depths (close range, large disparities) before a slanted textured wall, optionally over a
     floor; photo, procedural and flat materials. Every surface is planar, so truth stays exact."""
-    bank = bank or texture_bank(int(cfg["texture_size"]))
+    bank = bank or texture_bank(int(cfg["texture_size"]), cfg.get("photo_dirs") or ())
     oc = cfg["objects"]
     b = _Builder(rng, cfg, bank)
     f_full, B = float(cfg["rig"]["f"]), float(cfg["rig"]["baseline"])
@@ -567,7 +567,7 @@ def _draw_cameras(rng: np.random.Generator, cfg: Mapping[str, Any]) -> tuple[Cam
 
 
 def _frame_sample(world: World, rig: StereoRig, cams, R_cw, C, time_s, rng_noise, cfg, seed, frame) -> StereoSample:
-    bank = texture_bank(int(cfg["texture_size"]))
+    bank = texture_bank(int(cfg["texture_size"]), cfg.get("photo_dirs") or ())
     scale = rig.width / float(cfg["rig"]["width"])
     rngs = rng_noise.spawn(2)  # one noise stream per view: deterministic whichever thread runs first
     post = [lambda img, k=k: expose(img, cams[k], rig, rngs[k], scale) for k in range(2)]

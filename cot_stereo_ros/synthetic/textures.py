@@ -13,6 +13,7 @@ import functools
 import importlib.util
 import math
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -186,10 +187,42 @@ def _quantise(levels: list[np.ndarray]) -> list[np.ndarray]:
     return [np.clip(lv * 255.0 + 0.5, 0, 255).astype(np.uint8) for lv in levels]
 
 
-class TextureBank:
-    """Named mip-mapped textures (uint8 RGB levels): ``proc:<kind>:<i>`` and ``photo:<name>``."""
+PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp")
 
-    def __init__(self, size: int = 256) -> None:
+
+def photo_crops(folder: str | Path, size: int) -> dict[str, np.ndarray]:
+    """Square crops of the photographs in ``folder`` (sorted; spread along each image's long side,
+    as many as it holds side by side), resized to ``size`` x ``size`` float32 RGB: more real
+    texture for the scenes than the package photographs (e.g. the frames of a recorded drive;
+    never a benchmark's images). Named ``<folder name>/<file stem>#<crop>``. ValueError if the
+    folder holds no readable image."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"photo folder {folder}: no such directory")
+    out: dict[str, np.ndarray] = {}
+    for path in sorted(q for q in folder.iterdir() if q.suffix.lower() in PHOTO_SUFFIXES):
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None or min(img.shape[:2]) < 8:
+            continue
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        h, w = img.shape[:2]
+        side = min(h, w)
+        n = max(1, int(round(max(h, w) / side)))
+        for k in range(n):
+            o = 0 if n == 1 else int(round(k * (max(h, w) - side) / (n - 1)))
+            crop = img[o:o + side, :side] if h > w else img[:side, o:o + side]
+            interp = cv2.INTER_AREA if side > size else cv2.INTER_CUBIC
+            out[f"{folder.name}/{path.stem}#{k}"] = np.clip(cv2.resize(crop, (size, size), interpolation=interp), 0, 1)
+    if not out:
+        raise ValueError(f"photo folder {folder}: no readable image ({', '.join(PHOTO_SUFFIXES)})")
+    return out
+
+
+class TextureBank:
+    """Named mip-mapped textures (uint8 RGB levels): ``proc:<kind>:<i>`` and ``photo:<name>``
+    (the package photographs, and square crops of the images in ``photo_dirs``)."""
+
+    def __init__(self, size: int = 256, photo_dirs: Sequence[str | Path] = ()) -> None:
         if size < 8 or size & (size - 1):
             raise ValueError(f"texture size must be a power of two >= 8, got {size}")
         self.size = size
@@ -210,6 +243,9 @@ class TextureBank:
             interp = cv2.INTER_AREA if pw[0] * pw[1] < w * h else cv2.INTER_CUBIC
             img = np.clip(cv2.resize(img, (pw[0], pw[1]), interpolation=interp), 0.0, 1.0)
             self.levels[f"photo:{name}"] = _quantise(mip_pyramid(img))
+        for folder in photo_dirs:
+            for name, img in photo_crops(folder, size).items():
+                self.levels[f"photo:{name}"] = _quantise(mip_pyramid(img))
         self.names = sorted(self.levels)
 
     def matching(self, pattern: str) -> list[str]:
@@ -221,10 +257,14 @@ class TextureBank:
         return [n for n in self.names if n.startswith(pattern + ":")]
 
 
+def texture_bank(size: int = 256, photo_dirs: Sequence[str | Path] = ()) -> TextureBank:
+    """The process-wide texture bank for a tile size and photo folders (built once, deterministic)."""
+    return _cached_bank(int(size), tuple(str(Path(d)) for d in photo_dirs))
+
+
 @functools.lru_cache(maxsize=4)
-def texture_bank(size: int = 256) -> TextureBank:
-    """The process-wide texture bank for a tile size (built once, deterministic)."""
-    return TextureBank(size)
+def _cached_bank(size: int, photo_dirs: tuple[str, ...]) -> TextureBank:
+    return TextureBank(size, photo_dirs)
 
 
 class TextureAtlas:
@@ -271,7 +311,9 @@ class TextureAtlas:
         self.height0 = self.table[:, 0, 3].copy()
 
 
-@functools.lru_cache(maxsize=4)
-def texture_atlas(size: int = 256) -> TextureAtlas:
-    """The process-wide atlas of ``texture_bank(size)``."""
-    return TextureAtlas(texture_bank(size))
+def texture_atlas(bank: TextureBank) -> TextureAtlas:
+    """The atlas of ``bank``, packed once per bank."""
+    atlas = getattr(bank, "_atlas", None)
+    if atlas is None:
+        atlas = bank._atlas = TextureAtlas(bank)
+    return atlas
