@@ -403,7 +403,13 @@ def test_photo_folder_crops_join_the_photo_textures_and_keep_the_truth(tmp_path)
     assert _warp_error(s, s.disp_left)[vis].mean() < 1.6 * 2.0
     assert not np.array_equal(s.left, render_pair(4, {**cfg, "photo_dirs": []}).left)
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ValueError, match="no readable image"):
+    with pytest.raises(ConfigError, match="no readable image"):
         photo_crops(tmp_path / "empty", 32)
-    with pytest.raises(ValueError, match="no such directory"):
+    with pytest.raises(ConfigError, match="no such directory"):
         photo_crops(tmp_path / "missing", 32)
+    from cot_stereo_ros.synthetic.scenes import main
+    with pytest.raises(ConfigError, match="no readable image"):  # the CLI: before anything is written
+        main([str(tmp_path / "out"), "--pairs", "1", "--set", f"photo_dirs=[{tmp_path / 'empty'}]"])
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(ConfigError, match="list of folders"):
+        synthetic_config({"photo_dirs": 3})

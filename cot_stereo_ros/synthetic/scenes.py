@@ -90,6 +90,9 @@ def synthetic_config(cfg: Mapping[str, Any] | None = None, domain: str | None = 
     out = merge(base, domains[name] or {})
     out["domain"] = name
     _check_values(out, _defaults())
+    dirs = out.get("photo_dirs") or []
+    if not isinstance(dirs, list) or not all(isinstance(d, str) for d in dirs):
+        raise ConfigError(f"synthetic setting photo_dirs must be a list of folders, got {dirs!r}")
     return out
 
 
@@ -664,7 +667,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = {**parse_overrides(a.set), "render_scale": a.scale, **({"family": a.family} if a.family else {})}
     if a.drive and a.family == "objects":
         raise ConfigError("--drive renders the street family only")
-    make_rig(synthetic_config(cfg, a.domain))  # bad settings fail before anything is written
+    c = synthetic_config(cfg, a.domain)
+    make_rig(c)  # bad settings (and unreadable photo folders) fail before anything is written
+    texture_bank(int(c["texture_size"]), c.get("photo_dirs") or ())
     samples = (render_drive(a.pairs, a.seed, cfg, a.domain) if a.drive
                else (render_pair(a.seed + i, cfg, a.domain) for i in range(a.pairs)))
     save_synthetic_folder(samples, out)

@@ -18,6 +18,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from cot_stereo_ros.config import ConfigError
+
 # Natural photographs found inside installed packages: (package, relative path).
 # skimage's motorcycle stereo pair is deliberately absent: it is a real stereo benchmark scene.
 PHOTOS: dict[str, tuple[str, str]] = {
@@ -194,11 +196,11 @@ def photo_crops(folder: str | Path, size: int) -> dict[str, np.ndarray]:
     """Square crops of the photographs in ``folder`` (sorted; spread along each image's long side,
     as many as it holds side by side), resized to ``size`` x ``size`` float32 RGB: more real
     texture for the scenes than the package photographs (e.g. the frames of a recorded drive;
-    never a benchmark's images). Named ``<folder name>/<file stem>#<crop>``. ValueError if the
+    never a benchmark's images). Named ``<folder name>/<file stem>#<crop>``. ConfigError if the
     folder holds no readable image."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise ValueError(f"photo folder {folder}: no such directory")
+        raise ConfigError(f"photo folder {folder}: no such directory")
     out: dict[str, np.ndarray] = {}
     for path in sorted(q for q in folder.iterdir() if q.suffix.lower() in PHOTO_SUFFIXES):
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -214,7 +216,7 @@ def photo_crops(folder: str | Path, size: int) -> dict[str, np.ndarray]:
             interp = cv2.INTER_AREA if side > size else cv2.INTER_CUBIC
             out[f"{folder.name}/{path.stem}#{k}"] = np.clip(cv2.resize(crop, (size, size), interpolation=interp), 0, 1)
     if not out:
-        raise ValueError(f"photo folder {folder}: no readable image ({', '.join(PHOTO_SUFFIXES)})")
+        raise ConfigError(f"photo folder {folder}: no readable image ({', '.join(PHOTO_SUFFIXES)})")
     return out
 
 
