@@ -69,12 +69,12 @@ def stages(n: int, seed: int, cfg: dict, domain: str | None) -> dict:
 
     import cot_stereo_ros.synthetic.render as R_
     import cot_stereo_ros.synthetic.scenes as S
-    from cot_stereo_ros.synthetic.textures import texture_atlas, texture_bank
+    from cot_stereo_ros.synthetic.textures import texture_bank
 
     c = S.synthetic_config(cfg, domain)
     rig = S.make_rig(c)
     bank = texture_bank(int(c["texture_size"]))
-    atlas = texture_atlas(bank)
+    atlas = bank.atlas
     acc: dict[str, float] = {}
 
     def tick(k: str, t: float) -> float:

@@ -29,7 +29,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from cot_stereo_ros.synthetic.textures import TextureAtlas, TextureBank, texture_atlas, texture_bank
+from cot_stereo_ros.synthetic.textures import TextureAtlas, TextureBank, texture_bank
 from cot_stereo_ros.geometry import StereoRig
 
 NEAR = 0.05  # metres: surfaces nearer than this to a camera are not drawn
@@ -754,7 +754,7 @@ def render_views(world: World, rig: StereoRig, R_cw: np.ndarray, C: np.ndarray, 
     a worker thread when ``threads`` > 1 (numpy and OpenCV release the GIL), then the occlusion."""
     B = rig.baseline
     layers = _cull(_to_camera(world, R_cw.T, C, time_s), B)
-    atlas = texture_atlas(bank)
+    atlas = bank.atlas
 
     def view(cam_x: float, k: int):
         forms = _view_forms(layers, cam_x, rig)

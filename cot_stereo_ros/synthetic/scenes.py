@@ -96,6 +96,11 @@ def synthetic_config(cfg: Mapping[str, Any] | None = None, domain: str | None = 
     return out
 
 
+def scene_bank(cfg: Mapping[str, Any]) -> TextureBank:
+    """The texture bank of effective settings ``cfg`` (tile size and photo folders; built once)."""
+    return texture_bank(int(cfg["texture_size"]), cfg.get("photo_dirs") or ())
+
+
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -255,7 +260,7 @@ def build_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: StereoRig
                 bank: TextureBank | None = None) -> tuple[World, float]:
     """A street scene (surfaces in world coordinates; the left camera starts at the origin looking
     along +z, x right, y down) and the camera height. ``length``: extra road for a drive."""
-    bank = bank or texture_bank(int(cfg["texture_size"]), cfg.get("photo_dirs") or ())
+    bank = bank or scene_bank(cfg)
     sc, cam, sh = cfg["scene"], cfg["camera"], cfg["shapes"]
     b = _Builder(rng, cfg, bank)
     h = _uni(rng, cam["height"])
@@ -466,7 +471,7 @@ def build_objects_world(rng: np.random.Generator, cfg: Mapping[str, Any], rig: S
     """A Scene Flow-like scene: random boxes, thin rods, prisms and slanted planes at random poses
     and depths (close range, large disparities) before a slanted textured wall, optionally over a
     floor; photo, procedural and flat materials. Every surface is planar, so truth stays exact."""
-    bank = bank or texture_bank(int(cfg["texture_size"]), cfg.get("photo_dirs") or ())
+    bank = bank or scene_bank(cfg)
     oc = cfg["objects"]
     b = _Builder(rng, cfg, bank)
     f_full, B = float(cfg["rig"]["f"]), float(cfg["rig"]["baseline"])
@@ -570,7 +575,7 @@ def _draw_cameras(rng: np.random.Generator, cfg: Mapping[str, Any]) -> tuple[Cam
 
 
 def _frame_sample(world: World, rig: StereoRig, cams, R_cw, C, time_s, rng_noise, cfg, seed, frame) -> StereoSample:
-    bank = texture_bank(int(cfg["texture_size"]), cfg.get("photo_dirs") or ())
+    bank = scene_bank(cfg)
     scale = rig.width / float(cfg["rig"]["width"])
     rngs = rng_noise.spawn(2)  # one noise stream per view: deterministic whichever thread runs first
     post = [lambda img, k=k: expose(img, cams[k], rig, rngs[k], scale) for k in range(2)]
@@ -669,7 +674,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ConfigError("--drive renders the street family only")
     c = synthetic_config(cfg, a.domain)
     make_rig(c)  # bad settings (and unreadable photo folders) fail before anything is written
-    texture_bank(int(c["texture_size"]), c.get("photo_dirs") or ())
+    scene_bank(c)
     samples = (render_drive(a.pairs, a.seed, cfg, a.domain) if a.drive
                else (render_pair(a.seed + i, cfg, a.domain) for i in range(a.pairs)))
     save_synthetic_folder(samples, out)

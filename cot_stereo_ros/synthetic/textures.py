@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from cot_stereo_ros.config import ConfigError
+from cot_stereo_ros.datasets.readers import IMAGE_SUFFIXES, DatasetError, read_image
 
 # Natural photographs found inside installed packages: (package, relative path).
 # skimage's motorcycle stereo pair is deliberately absent: it is a real stereo benchmark scene.
@@ -189,9 +190,6 @@ def _quantise(levels: list[np.ndarray]) -> list[np.ndarray]:
     return [np.clip(lv * 255.0 + 0.5, 0, 255).astype(np.uint8) for lv in levels]
 
 
-PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp")
-
-
 def photo_crops(folder: str | Path, size: int) -> dict[str, np.ndarray]:
     """Square crops of the photographs in ``folder`` (sorted; spread along each image's long side,
     as many as it holds side by side), resized to ``size`` x ``size`` float32 RGB: more real
@@ -202,11 +200,14 @@ def photo_crops(folder: str | Path, size: int) -> dict[str, np.ndarray]:
     if not folder.is_dir():
         raise ConfigError(f"photo folder {folder}: no such directory")
     out: dict[str, np.ndarray] = {}
-    for path in sorted(q for q in folder.iterdir() if q.suffix.lower() in PHOTO_SUFFIXES):
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None or min(img.shape[:2]) < 8:
+    for path in sorted(q for q in folder.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES):
+        try:
+            img = read_image(path)
+        except DatasetError:
             continue
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+        if min(img.shape[:2]) < 8:
+            continue
+        img = img.astype(np.float32) / 255.0
         h, w = img.shape[:2]
         side = min(h, w)
         n = max(1, int(round(max(h, w) / side)))
@@ -216,7 +217,7 @@ def photo_crops(folder: str | Path, size: int) -> dict[str, np.ndarray]:
             interp = cv2.INTER_AREA if side > size else cv2.INTER_CUBIC
             out[f"{folder.name}/{path.stem}#{k}"] = np.clip(cv2.resize(crop, (size, size), interpolation=interp), 0, 1)
     if not out:
-        raise ConfigError(f"photo folder {folder}: no readable image ({', '.join(PHOTO_SUFFIXES)})")
+        raise ConfigError(f"photo folder {folder}: no readable image ({', '.join(IMAGE_SUFFIXES)})")
     return out
 
 
@@ -249,6 +250,11 @@ class TextureBank:
             for name, img in photo_crops(folder, size).items():
                 self.levels[f"photo:{name}"] = _quantise(mip_pyramid(img))
         self.names = sorted(self.levels)
+
+    @functools.cached_property
+    def atlas(self) -> "TextureAtlas":
+        """All of the bank's textures packed into one image for the renderer, packed on first use."""
+        return TextureAtlas(self)
 
     def matching(self, pattern: str) -> list[str]:
         """Texture names for a pattern: ``photo`` (any photo), ``proc:<kind>`` or an exact name."""
@@ -311,11 +317,3 @@ class TextureAtlas:
         self.y0m = (self.table[..., 1] - 0.5).reshape(-1).astype(np.float32)
         self.width0 = self.table[:, 0, 2].copy()
         self.height0 = self.table[:, 0, 3].copy()
-
-
-def texture_atlas(bank: TextureBank) -> TextureAtlas:
-    """The atlas of ``bank``, packed once per bank."""
-    atlas = getattr(bank, "_atlas", None)
-    if atlas is None:
-        atlas = bank._atlas = TextureAtlas(bank)
-    return atlas
