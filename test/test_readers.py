@@ -195,6 +195,17 @@ def test_bad_folders_are_clear_errors(tmp_path):
     assert issubclass(DatasetError, ValueError)
 
 
+def test_a_pair_of_two_sizes_names_both_files_within_the_folder(tmp_path):
+    import cv2
+
+    for side, h in (("left", 24), ("right", 20)):
+        (tmp_path / "p" / side).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / "p" / side / "0.png"), np.zeros((h, 32, 3), np.uint8))
+    reader = open_folder(tmp_path / "p")
+    with pytest.raises(DatasetError, match=r"^left/0.png is 32x24 but right/0.png is 32x20$"):
+        reader.images(0)
+
+
 def test_real_motorcycle_pair_reads_as_middlebury(tmp_path):
     from cot_stereo_ros.baselines import sgbm_disparity
     from cot_stereo_ros.metrics import disparity_metrics

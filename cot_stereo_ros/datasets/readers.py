@@ -207,6 +207,13 @@ class FolderReader:
     def has_ground_truth(self) -> bool:
         return any(e.disp is not None for e in self.entries)
 
+    def _rel(self, path: Path) -> str:
+        """``path`` as the user would find it: relative to the folder given (left/0.png, not 0.png)."""
+        try:
+            return str(Path(path).relative_to(self.root))
+        except ValueError:
+            return str(path)
+
     def images(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """The left and right images of pair ``i`` only (no ground truth is read)."""
         if not -len(self) <= i < len(self):
@@ -215,7 +222,8 @@ class FolderReader:
         left, right = read_image(e.left), read_image(e.right)
         if left.shape != right.shape:
             raise DatasetError(
-                f"{e.left.name} is {left.shape[1]}x{left.shape[0]} but {e.right.name} is {right.shape[1]}x{right.shape[0]}")
+                f"{self._rel(e.left)} is {left.shape[1]}x{left.shape[0]} but {self._rel(e.right)} is "
+                f"{right.shape[1]}x{right.shape[0]}")
         return left, right
 
     def __getitem__(self, i: int) -> StereoPair:
@@ -244,7 +252,8 @@ class FolderReader:
                 raise DatasetError(f"{e.disp}: unknown disparity kind {e.kind!r}")
             if disp.shape != left.shape[:2]:
                 raise DatasetError(
-                    f"{e.disp.name} is {disp.shape[1]}x{disp.shape[0]} but {e.left.name} is {left.shape[1]}x{left.shape[0]}")
+                    f"{self._rel(e.disp)} is {disp.shape[1]}x{disp.shape[0]} but {self._rel(e.left)} is "
+                    f"{left.shape[1]}x{left.shape[0]}")
             if e.occ is not None and e.occ.is_file():
                 m = cv2.imread(str(e.occ), cv2.IMREAD_GRAYSCALE)
                 if m is None or m.shape != disp.shape:
