@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -292,6 +293,14 @@ def test_truncated_bag_is_one_line_error(bags, tmp_path, fmt):
     with pytest.raises(BagError, match="cannot open bag \\(corrupted or truncated\\?\\)") as info:
         extract_pairs([cut], **QUIET)
     assert "\n" not in str(info.value)
+    if fmt == "ros1":
+        return
+    folder = tmp_path / "cut_folder"  # the same cut storage file inside its ROS 2 bag folder
+    shutil.copytree(src, folder)
+    next(folder.glob(f"*{f.suffix}")).write_bytes(data[: len(data) // 2])
+    with pytest.raises(BagError) as info:
+        extract_pairs([folder], **QUIET)
+    assert ("`mcap recover`" if fmt == "mcap" else "sqlite3's `.recover`") in str(info.value)
 
 
 def test_damaged_chunk_reads_the_rest(tmp_path):

@@ -99,6 +99,14 @@ def _one_line(exc: BaseException) -> str:
     return text.strip().splitlines()[0] if text.strip() else type(exc).__name__
 
 
+def _storage_kinds(path: Path) -> set[str]:
+    """The storage suffixes of one input: its own, or those of the files in a ROS 2 bag folder
+    (".dir" where the folder holds none: only its metadata.yaml can help)."""
+    if path.is_file():
+        return {path.suffix}
+    return {f.suffix for f in path.iterdir() if f.suffix in (".mcap", ".db3")} or {".dir"}
+
+
 def open_bags(paths: Sequence[str | Path]):
     """An opened rosbags AnyReader over the inputs (use as a context manager's result; close it)."""
     from rosbags.highlevel import AnyReader, AnyReaderError
@@ -106,7 +114,7 @@ def open_bags(paths: Sequence[str | Path]):
 
     bag_paths = resolve_bag_paths(paths)
     names = ", ".join(str(p) for p in bag_paths)
-    kinds = {p.suffix if p.is_file() else ".dir" for p in bag_paths}
+    kinds = set().union(*(_storage_kinds(p) for p in bag_paths))
     hint = {".bag": "`rosbag reindex` repairs a ROS 1 bag whose recording was cut off",
             ".mcap": "`mcap recover` repairs a cut-off MCAP file",
             ".db3": "sqlite3's `.recover` salvages a damaged .db3"}
