@@ -15,6 +15,7 @@ INSTALL_REQUIRES = [
     "numpy==2.4.6",
     "opencv-python-headless==5.1.0.95",
     "rosbags==0.11.9",
+    "mcap==1.6.0",  # reads an MCAP file cut off before its summary, which rosbags refuses (bags/recover.py)
     "pyyaml==6.0.4",
     "tqdm==4.70.1",
     "onnx==1.23.2",

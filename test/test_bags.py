@@ -303,6 +303,28 @@ def test_truncated_bag_is_one_line_error(bags, tmp_path, fmt):
     assert ("`mcap recover`" if fmt == "mcap" else "sqlite3's `.recover`") in str(info.value)
 
 
+def test_cut_off_mcap_reads_the_complete_messages_before_the_cut(tmp_path):
+    w, h = 480, 360  # raw pairs of about 1 MB: rosbags closes an MCAP chunk after each
+    rig = StereoRig.synthetic(300.0, 0.2, w, h)
+    rng = np.random.default_rng(0)
+    frames = [tuple(cv2.resize(rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8), (w, h)) for _ in "lr")
+              for _ in range(6)]
+    src = tmp_path / "drive"
+    write_drive(src, frames, rig, fmt="mcap")
+    f = next(src.glob("*.mcap"))
+    data = f.read_bytes()
+    f.write_bytes(data[: int(len(data) * 0.6)])  # the recorder killed: no summary, no footer
+    for given in (src, f):  # the bag folder (metadata.yaml intact) and the file alone
+        logs = []
+        pairs, rep = extract_pairs([given], ExtractOptions(sync="exact", min_change=0), log=logs.append)
+        assert 0 < len(pairs) < len(frames)
+        for p, (left, right) in zip(pairs, frames):
+            np.testing.assert_array_equal(p.left, left)
+            np.testing.assert_array_equal(p.right, right)
+        assert any("complete messages from the start" in line for line in rep.summary_lines())
+        assert any("`mcap recover`" in line for line in logs)
+
+
 def test_damaged_chunk_reads_the_rest(tmp_path):
     frames = [(smooth_texture(i), smooth_texture(i + 50)) for i in range(12)]
     p = tmp_path / "long.bag"

@@ -107,8 +107,39 @@ def _storage_kinds(path: Path) -> set[str]:
     return {f.suffix for f in path.iterdir() if f.suffix in (".mcap", ".db3")} or {".dir"}
 
 
-def open_bags(paths: Sequence[str | Path]):
-    """An opened rosbags AnyReader over the inputs (use as a context manager's result; close it)."""
+def _single_mcap(bag_paths: Sequence[Path]) -> Path | None:
+    """The one MCAP file of the inputs (a file, or the only one in a bag folder), else None."""
+    if len(bag_paths) != 1:
+        return None
+    p = bag_paths[0]
+    found = [p] if p.is_file() else sorted(p.glob("*.mcap"))
+    return found[0] if len(found) == 1 and found[0].suffix == ".mcap" else None
+
+
+def _read_cut_mcap(bag_paths: Sequence[Path], why: str, log: Log):
+    """A ``bags.recover.CutMcapReader`` over the inputs' one MCAP file where rosbags cannot open it
+    (a recording cut off, a broken metadata.yaml) but complete messages precede the damage; else None."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from .recover import CutMcapReader
+
+    path = _single_mcap(bag_paths)
+    if path is None:
+        return None
+    reader = CutMcapReader(path, get_typestore(Stores.ROS2_JAZZY))
+    if not reader.message_count:
+        return None
+    end = (f"the file breaks off after them ({reader.cut}); `mcap recover` rebuilds it for other tools"
+           if reader.cut else "the file itself is complete")
+    reader.note = (f"warning: {path}: rosbags cannot open it ({why}); reading its {reader.message_count} "
+                   f"complete messages from the start instead: {end}")
+    log(reader.note)
+    return reader
+
+
+def open_bags(paths: Sequence[str | Path], log: Log = _stderr):
+    """An opened rosbags AnyReader over the inputs (use as a context manager's result; close it).
+    An MCAP file rosbags refuses is read from its start where it can be (``_read_cut_mcap``)."""
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.typesys import Stores, get_typestore
 
@@ -125,6 +156,9 @@ def open_bags(paths: Sequence[str | Path]):
     except Exception as exc:  # AnyReaderError, or the storage backends' own (sqlite3, struct, yaml...)
         known = isinstance(exc, (AnyReaderError, FileNotFoundError))
         what = _one_line(exc) if known else f"{type(exc).__name__}: {_one_line(exc)}"
+        cut = _read_cut_mcap(bag_paths, what.rstrip("."), log)
+        if cut is not None:
+            return cut
         raise BagError(f"{names}: cannot open bag (corrupted or truncated?): {what.rstrip('.')}; {fix}") from None
     return reader
 
@@ -405,7 +439,7 @@ class BagSource:
         self.opts.validate()
         self.log = log
         self.progress = progress
-        self.reader = open_bags(paths)
+        self.reader = open_bags(paths, log)
         self.paths = list(self.reader.paths)
         try:
             self.table = topic_table(self.reader)
@@ -415,6 +449,8 @@ class BagSource:
             self.close()
             raise
         self.report = ExtractReport(topics=self.topics)
+        if getattr(self.reader, "note", ""):  # an MCAP file read from its start (bags.recover)
+            self.report.corrupted.append(self.reader.note)
         for r in self.topics.reasons:
             self.log(f"topics: {r}")
 
