@@ -11,3 +11,9 @@ OCCLUSION_METHODS = ("range", "lrcheck", "union")  # how occlusion is estimated 
 OCCLUSION = (*OCCLUSION_METHODS, "none")  # the engine's and the node's option: a method, or no occlusion
 FILL_ORDERS = ("after", "before")  # the left-right fill relative to the classical matchers' fusion (engine)
 MAX_SCALE = 2.0  # largest inference scale: above 1 the views are upsampled (bicubic) and the range widened
+
+
+def backend_for(precision: str) -> str:
+    """The backend a precision runs on, for the CLIs that have no ``--backend``: int8 is ONNX
+    Runtime's quantised graph, everything else PyTorch."""
+    return "onnxruntime" if precision == "int8" else "torch"

@@ -16,6 +16,24 @@ EXIT_INTERRUPTED = 130
 MAX_ERROR_CHARS = 300  # an error line stays one readable line, whatever the input held
 
 
+def add_profile_flags(p: argparse.ArgumentParser, verb: str, default: str) -> None:
+    """``--profile``, ``--scale`` and ``--precision`` (None when not given: the profile's value, then
+    the engine's); ``verb`` says what the CLI does with the output, ``default`` the profile without one."""
+    from cot_stereo_ros.choices import PRECISIONS
+    from cot_stereo_ros.profiles import PROFILES
+
+    p.add_argument("--profile", choices=PROFILES, default=None,
+                   help=f"{verb} what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
+                        "--precision, --fill-inconsistent, --fuse-sgbm and --fuse-bm given explicitly override it "
+                        f"(default: {default})")
+    p.add_argument("--scale", type=float, default=None,
+                   help="run the network on images resized by this factor in (0, 2] (above 1: upsampled; disparity "
+                        "at the input size; default 1, or the profile's)")
+    p.add_argument("--precision", default=None, choices=PRECISIONS,
+                   help="the network's arithmetic (StereoEngine precision; bf16 needs AVX512-BF16/AMX or CUDA, int8 "
+                        "the onnxruntime backend; see README; default auto, or the profile's)")
+
+
 def add_fusion_flags(p: argparse.ArgumentParser, sgbm_default: str) -> None:
     """``--[no-]fuse-sgbm`` and ``--[no-]fuse-bm`` (the engine's ``fuse_sgbm`` / ``fuse_bm``; None
     when not given, so a profile's value stands); ``sgbm_default`` is what the help says without."""

@@ -25,13 +25,13 @@ import cv2
 import numpy as np
 
 from cot_stereo_ros.baselines import BASELINES
-from cot_stereo_ros.choices import MAX_SCALE, PRECISIONS
-from cot_stereo_ros.cli_common import add_fusion_flags, fusion_options, run_cli
+from cot_stereo_ros.choices import MAX_SCALE, backend_for
+from cot_stereo_ros.cli_common import add_fusion_flags, add_profile_flags, fusion_options, run_cli
 from cot_stereo_ros.datasets.readers import StereoPair, open_folder
 from cot_stereo_ros.fileio import atomic_write
 from cot_stereo_ros.metrics import combine, disparity_metrics, kitti_fill, occlusion_metrics
 from cot_stereo_ros.outputs import colorize_disparity
-from cot_stereo_ros.profiles import PROFILES, resolve_profile
+from cot_stereo_ros.profiles import resolve_profile
 
 METHODS = ("model", "sgbm", "bm")
 COLUMNS = (  # (key, header, format)
@@ -64,17 +64,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-pairs", type=int, default=None, help="evaluate at most N pairs")
     p.add_argument("--device", default="cpu", help="inference device for the network (cpu, cuda)")
     p.add_argument("--num-disp", type=int, default=128, help="disparity range of the baselines (default 128)")
-    p.add_argument("--profile", choices=PROFILES, default=None,
-                   help="score what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
-                        "--precision, --fill-inconsistent, --fuse-sgbm and --fuse-bm given explicitly override it (default: the "
-                        "network alone)")
-    p.add_argument("--scale", type=float, default=None,
-                   help="run the network on images resized by this factor in (0, 2] (above 1: upsampled; disparity "
-                        "scored at full size; "
-                        "default 1, or the profile's)")
-    p.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="the network's arithmetic (StereoEngine precision; bf16 needs AVX512-BF16/AMX or CUDA; "
-                        "default auto, or the profile's)")
+    add_profile_flags(p, "score", "the network alone")
     p.add_argument("--fill-inconsistent", action="store_true", default=None,
                    help="fill pixels that fail the left-right check with their background neighbour, to score "
                         "what disparity_node publishes by default (off: the network alone)")
@@ -109,7 +99,8 @@ def _model_method(checkpoint: str | None, device: str, scale: float | str = 1.0,
     blend = {} if lr_blend is None else {"lr_blend": lr_blend}
     try:
         engine = StereoEngine(checkpoint=str(path), device=device, scale=1.0 if scale == "auto" else scale,
-                              fill_inconsistent=fill_inconsistent, precision=precision, occlusion=occlusion,
+                              fill_inconsistent=fill_inconsistent, precision=precision,
+                              backend=backend_for(precision), occlusion=occlusion,
                               fuse_sgbm=fuse_sgbm, fuse_bm=fuse_bm, **blend, **(fusion or {}))
     except ValueError as exc:
         raise EvaluateError(str(exc)) from None

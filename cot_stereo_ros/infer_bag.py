@@ -20,9 +20,9 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from cot_stereo_ros.choices import PRECISIONS
-from cot_stereo_ros.cli_common import add_fusion_flags, fusion_options, run_cli
-from cot_stereo_ros.profiles import PROFILES, resolve_profile
+from cot_stereo_ros.choices import backend_for
+from cot_stereo_ros.cli_common import add_fusion_flags, add_profile_flags, fusion_options, run_cli
+from cot_stereo_ros.profiles import resolve_profile
 
 
 class InferBagError(ValueError):
@@ -40,16 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output bag (a .bag file for ROS 1 input, a folder for ROS 2); must not exist")
     p.add_argument("--checkpoint", default=None, help="network weights (default: the shipped weights)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
-    p.add_argument("--profile", choices=PROFILES, default=None,
-                   help="write what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
-                        "--precision, --[no-]fill-inconsistent, --[no-]fuse-sgbm and --[no-]fuse-bm given explicitly override it "
-                        "(default: accurate)")
-    p.add_argument("--scale", type=float, default=None,
-                   help="run the network on images resized by this factor in (0, 2] (above 1: upsampled; default 1, "
-                        "or the profile's)")
-    p.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="the network's arithmetic (bf16 needs AVX512-BF16/AMX or CUDA; int8 the onnxruntime "
-                        "backend; see README; default auto, or the profile's)")
+    add_profile_flags(p, "write", "accurate")
     p.add_argument("--format", choices=("mcap", "sqlite3"), default="mcap", help="output storage for ROS 2 input")
     p.add_argument("--ns", default=None, help="namespace of the added topics (default: that of the left camera, e.g. /stereo)")
     p.add_argument("--left", default=None, help="left image topic (default: discovered)")
@@ -138,7 +129,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             want.remove("occlusion")
         try:
             engine = StereoEngine(checkpoint=str(checkpoint), device=args.device, fill_inconsistent=st["fill_inconsistent"],
-                                  precision=st["precision"], scale=1.0 if st["scale"] == "auto" else st["scale"],
+                                  precision=st["precision"], backend=backend_for(st["precision"]),
+                                  scale=1.0 if st["scale"] == "auto" else st["scale"],
                                   occlusion=st["occlusion"], fuse_sgbm=st["fuse_sgbm"], fuse_bm=st["fuse_bm"], **blend,
                                   **(fusion_options(st["fuse_sgbm_config"]) if st["fuse_sgbm"] else {}))
         except ValueError as exc:

@@ -106,6 +106,17 @@ def test_checkpoint_through_engine(folder, tmp_path):
     assert "occ_f1" in m
 
 
+def test_int8_runs_on_onnx_runtime_without_a_backend_flag(folder, tmp_path):
+    from cot_stereo_ros.choices import backend_for
+    from cot_stereo_ros.models import build_model
+    from cot_stereo_ros.models.checkpoint import save_checkpoint
+
+    assert [backend_for(p) for p in ("auto", "fp32", "bf16", "int8")] == ["torch"] * 3 + ["onnxruntime"]
+    ckpt = str(save_checkpoint(tmp_path / "tiny.pt", build_model("fast", max_disp=32)))
+    res = evaluate(folder, ["model"], checkpoint=ckpt, max_pairs=1, log=lambda s: None, precision="int8")
+    assert res["precision"] == "int8" and np.isfinite(res["methods"]["model"]["epe_all"])
+
+
 @pytest.mark.skipif(importlib.util.find_spec("cot_stereo_ros.engine") is None, reason="engine not written yet")
 def test_scale_runs_the_network_smaller_and_scores_at_full_size(folder, tmp_path):
     from cot_stereo_ros.models import build_model
