@@ -321,8 +321,21 @@ def test_cut_off_mcap_reads_the_complete_messages_before_the_cut(tmp_path):
         for p, (left, right) in zip(pairs, frames):
             np.testing.assert_array_equal(p.left, left)
             np.testing.assert_array_equal(p.right, right)
-        assert any("complete messages from the start" in line for line in rep.summary_lines())
+        assert any("complete messages of" in line for line in rep.summary_lines())
         assert any("`mcap recover`" in line for line in logs)
+    # a split recording killed in its second file: no metadata.yaml (rosbag2 writes it at the end)
+    split = tmp_path / "split"
+    split.mkdir()
+    later = tmp_path / "later"
+    write_drive(later, frames, rig, fmt="mcap", start_ns=1_700_000_010_000_000_000)
+    shutil.copy(next(later.glob("*.mcap")), split / "drive_1.mcap")
+    (split / "drive_0.mcap").write_bytes(data)  # the complete first split
+    (split / "drive_1.mcap").write_bytes((split / "drive_1.mcap").read_bytes()[: int(len(data) * 0.6)])
+    pairs, rep = extract_pairs([split], ExtractOptions(sync="exact", min_change=0), **QUIET)
+    assert len(frames) < len(pairs) < 2 * len(frames)
+    assert [p.stamp_ns for p in pairs] == sorted(p.stamp_ns for p in pairs)  # the first split first
+    np.testing.assert_array_equal(pairs[len(frames)].left, frames[0][0])
+    assert any("drive_1.mcap breaks off" in line for line in rep.summary_lines())
 
 
 def test_damaged_chunk_reads_the_rest(tmp_path):

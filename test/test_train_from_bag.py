@@ -201,8 +201,15 @@ def test_infer_bag_profile_realtime_writes_one_view(trained, tiny_bag, tmp_path,
     with pytest.raises(SystemExit) as info:
         infer_bag.cli([str(tiny_bag), "--out", str(tmp_path / "x.bag"), "--profile", "fast"])
     assert info.value.code == 2 and "'accurate', 'balanced', 'realtime'" in capsys.readouterr().err
-    rc, _, err = run_cli(capsys, infer_bag.cli, [str(tiny_bag), "--out", str(tmp_path / "y.bag"), "--precision", "int8"])
-    assert_one_line_error(rc, err, "precision int8 needs backend='onnxruntime'")
+    with pytest.raises(SystemExit) as info:
+        infer_bag.cli([str(tiny_bag), "--out", str(tmp_path / "x.bag"), "--precision", "int4"])
+    assert info.value.code == 2 and "'fp32', 'bf16', 'fp16', 'int8'" in capsys.readouterr().err
+    rc, text, err = run_cli(capsys, infer_bag.cli, [str(tiny_bag), "--out", str(tmp_path / "y.bag"), "--checkpoint",
+                                                    str(trained / "adapted.pt"), "--no-progress", "--precision", "int8",
+                                                    "--max-pairs", "1"])  # int8: ONNX Runtime without a backend flag
+    assert rc == 0, err
+    with AnyReader([tmp_path / "y.bag"]) as r:
+        assert "/stereo/disparity" in {c.topic for c in r.connections}
     (tmp_path / "typo.yaml").write_text("sgbm_select: {windw: 9}\n")
     out = tmp_path / "z.bag"
     rc, _, err = run_cli(capsys, infer_bag.cli, [str(tiny_bag), "--out", str(out), "--fuse-sgbm-config",

@@ -107,32 +107,37 @@ def _storage_kinds(path: Path) -> set[str]:
     return {f.suffix for f in path.iterdir() if f.suffix in (".mcap", ".db3")} or {".dir"}
 
 
-def _single_mcap(bag_paths: Sequence[Path]) -> Path | None:
-    """The one MCAP file of the inputs (a file, or the only one in a bag folder), else None."""
-    if len(bag_paths) != 1:
-        return None
-    p = bag_paths[0]
-    found = [p] if p.is_file() else sorted(p.glob("*.mcap"))
-    return found[0] if len(found) == 1 and found[0].suffix == ".mcap" else None
+def _mcap_files(bag_paths: Sequence[Path]) -> list[Path] | None:
+    """The MCAP files of the inputs (files, or those in ROS 2 bag folders), or None where any input
+    holds something else."""
+    out: list[Path] = []
+    for p in bag_paths:
+        found = [p] if p.is_file() else sorted(p.glob("*.mcap"))
+        if not found or any(f.suffix != ".mcap" for f in found) or (p.is_dir() and any(p.glob("*.db3"))):
+            return None
+        out.extend(found)
+    return out
 
 
 def _read_cut_mcap(bag_paths: Sequence[Path], why: str, log: Log):
-    """A ``bags.recover.CutMcapReader`` over the inputs' one MCAP file where rosbags cannot open it
+    """A ``bags.recover.CutMcapReader`` over the inputs' MCAP files where rosbags cannot open them
     (a recording cut off, a broken metadata.yaml) but complete messages precede the damage; else None."""
     from rosbags.typesys import Stores, get_typestore
 
     from .recover import CutMcapReader
 
-    path = _single_mcap(bag_paths)
-    if path is None:
+    files = _mcap_files(bag_paths)
+    if not files:
         return None
-    reader = CutMcapReader(path, get_typestore(Stores.ROS2_JAZZY))
+    reader = CutMcapReader(files, get_typestore(Stores.ROS2_JAZZY))
     if not reader.message_count:
         return None
-    end = (f"the file breaks off after them ({reader.cut}); `mcap recover` rebuilds it for other tools"
-           if reader.cut else "the file itself is complete")
-    reader.note = (f"warning: {path}: rosbags cannot open it ({why}); reading its {reader.message_count} "
-                   f"complete messages from the start instead: {end}")
+    cut = "; ".join(f"{p.name} breaks off ({why_cut})" for p, why_cut in reader.cuts.items())
+    end = (f"{cut}; `mcap recover` rebuilds {'it' if len(reader.cuts) == 1 else 'them'} for other tools" if cut
+           else "the files themselves are complete")
+    what = files[0] if len(files) == 1 else f"{len(files)} MCAP files"
+    reader.note = (f"warning: {', '.join(str(p) for p in bag_paths)}: rosbags cannot open it ({why}); reading the "
+                   f"{reader.message_count} complete messages of {what} from the start instead: {end}")
     log(reader.note)
     return reader
 

@@ -1,4 +1,4 @@
-"""Reading an MCAP file whose end is missing: a recording cut off by a crash or a power loss.
+"""Reading MCAP files whose end is missing: a recording cut off by a crash or a power loss.
 
 rosbags opens an MCAP file through its summary section, which a recorder writes when it closes;
 a file cut off mid-write has none and is refused. The ``mcap`` package's ``StreamReader`` reads
@@ -25,17 +25,36 @@ class CutConnection:
 
 
 class CutMcapReader:
-    """The messages of an MCAP file up to its last complete record (module doc)."""
+    """The messages of MCAP files up to each one's last complete record (module doc). Several files
+    (a split recording whose last split was cut off) are read one after the other, in the order of
+    their first message."""
 
-    def __init__(self, path: str | Path, typestore: Any) -> None:
-        self.paths = [Path(path)]
+    def __init__(self, paths: Sequence[str | Path], typestore: Any) -> None:
         self.typestore = typestore
-        self.cut: str | None = None  # why the scan stopped early (None: the file ended cleanly)
+        self.cuts: dict[Path, str] = {}  # the files whose scan stopped early, and why
+        scans = sorted((self._scan(Path(p)) for p in paths), key=lambda sc: (sc[1] is None, sc[1] or 0))
+        self.paths = [sc[0] for sc in scans]
+        self._ids: dict[tuple[Path, int], CutConnection] = {}  # (file, its channel id) -> connection
+        first = [sc[1] for sc in scans if sc[1] is not None]
+        last = [sc[2] for sc in scans if sc[2] is not None]
+        for path, _, _, channels, names, counts in scans:
+            for c in channels:
+                if c.message_encoding == "cdr":
+                    conn = CutConnection(len(self._ids), c.topic, names.get(c.schema_id, ""), counts.get(c.id, 0))
+                    self._ids[path, c.id] = conn
+        self.connections = list(self._ids.values())
+        self.message_count = sum(c.msgcount for c in self.connections)
+        self.start_time = min(first) if first else 0
+        self.end_time = max(last) + 1 if last else 0
+        self.note = ""  # the warning its opener gives (bags.reader.open_bags)
+
+    def _scan(self, path: Path) -> tuple[Path, int | None, int | None, list[Any], dict[int, str], dict[int, int]]:
+        """(path, first and last log time, channels, schema names, message count per channel) of one file."""
         schemas: dict[int, Any] = {}
-        channels: dict[int, Any] = {}
+        channels: dict[int, Any] = {}  # a writer may repeat a channel's record (rosbags does, per chunk)
         counts: dict[int, int] = {}
-        first, last = None, None
-        for rec in self._records():
+        first = last = None
+        for rec in self._records(path):
             kind = type(rec).__name__
             if kind == "Schema":
                 schemas[rec.id] = rec
@@ -46,24 +65,18 @@ class CutMcapReader:
                 t = int(rec.log_time)
                 first, last = (t, t) if first is None else (min(first, t), max(last, t))
         self._register(schemas.values())
-        self.connections = [
-            CutConnection(c.id, c.topic, schemas[c.schema_id].name if c.schema_id in schemas else "", counts.get(c.id, 0))
-            for c in channels.values() if c.message_encoding == "cdr"]
-        self.message_count = sum(c.msgcount for c in self.connections)
-        self.start_time = first if first is not None else 0
-        self.end_time = last + 1 if last is not None else 0
-        self.note = ""  # the warning its opener gives (bags.reader.open_bags)
+        return path, first, last, list(channels.values()), {i: s.name for i, s in schemas.items()}, counts
 
-    def _records(self) -> Iterator[Any]:
-        """The file's records in order, decompressed out of their chunks, until the end or the cut."""
+    def _records(self, path: Path) -> Iterator[Any]:
+        """A file's records in order, decompressed out of their chunks, until its end or the cut."""
         from mcap.stream_reader import StreamReader
 
-        with open(self.paths[0], "rb") as f:
+        with open(path, "rb") as f:
             try:
                 yield from StreamReader(f, skip_magic=False, emit_chunks=False).records
             except Exception as exc:  # the mcap package raises its own types, struct's and EOFError
                 text = str(exc).strip().splitlines()
-                self.cut = f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+                self.cuts[path] = f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
     def _register(self, schemas: Any) -> None:
         """Message definitions the typestore lacks, from the file's own schemas."""
@@ -81,14 +94,16 @@ class CutMcapReader:
 
     def messages(self, connections: Sequence[CutConnection] | None = None,
                  start: int | None = None) -> Iterator[tuple[CutConnection, int, bytes]]:
-        """(connection, log time in ns, raw CDR bytes) in the file's order, from ``start`` on."""
-        wanted = {c.id: c for c in (connections if connections is not None else self.connections)}
-        for rec in self._records():
-            if type(rec).__name__ != "Message" or rec.channel_id not in wanted:
-                continue
-            if start is not None and rec.log_time < start:
-                continue
-            yield wanted[rec.channel_id], int(rec.log_time), rec.data
+        """(connection, log time in ns, raw CDR bytes) in the files' order, from ``start`` on."""
+        wanted = {c.id for c in (connections if connections is not None else self.connections)}
+        for path in self.paths:
+            for rec in self._records(path):
+                if type(rec).__name__ != "Message":
+                    continue
+                conn = self._ids.get((path, rec.channel_id))
+                if conn is None or conn.id not in wanted or (start is not None and rec.log_time < start):
+                    continue
+                yield conn, int(rec.log_time), rec.data
 
     def deserialize(self, raw: bytes, msgtype: str) -> Any:
         return self.typestore.deserialize_cdr(raw, msgtype)
