@@ -134,7 +134,7 @@ def _read_cut_mcap(bag_paths: Sequence[Path], why: str, log: Log):
         return None
     cut = "; ".join(f"{p.name} breaks off ({why_cut})" for p, why_cut in reader.cuts.items())
     end = (f"{cut}; `mcap recover` rebuilds {'it' if len(reader.cuts) == 1 else 'them'} for other tools" if cut
-           else "the files themselves are complete")
+           else "the file itself is complete" if len(files) == 1 else "the files themselves are complete")
     what = files[0] if len(files) == 1 else f"{len(files)} MCAP files"
     reader.note = (f"warning: {', '.join(str(p) for p in bag_paths)}: rosbags cannot open it ({why}); reading the "
                    f"{reader.message_count} complete messages of {what} from the start instead: {end}")
