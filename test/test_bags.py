@@ -323,6 +323,12 @@ def test_cut_off_mcap_reads_the_complete_messages_before_the_cut(tmp_path):
             np.testing.assert_array_equal(p.right, right)
         assert any("complete messages of" in line for line in rep.summary_lines())
         assert any("`mcap recover`" in line for line in logs)
+    whole = tmp_path / "whole"  # a complete file beside a broken metadata.yaml: read all of it
+    shutil.copytree(src, whole)
+    next(whole.glob("*.mcap")).write_bytes(data)
+    (whole / "metadata.yaml").write_text("rosbag2_bagfile_information: [\n")
+    pairs, rep = extract_pairs([whole], ExtractOptions(sync="exact", min_change=0), **QUIET)
+    assert len(pairs) == len(frames) and any("the file itself is complete" in line for line in rep.summary_lines())
     # a split recording killed in its second file: no metadata.yaml (rosbag2 writes it at the end)
     split = tmp_path / "split"
     split.mkdir()
