@@ -11,6 +11,9 @@ import errno
 import sys
 from typing import Any, Callable, Sequence
 
+from cot_stereo_ros.choices import PRECISIONS
+from cot_stereo_ros.profiles import PROFILES
+
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 MAX_ERROR_CHARS = 300  # an error line stays one readable line, whatever the input held
@@ -19,9 +22,6 @@ MAX_ERROR_CHARS = 300  # an error line stays one readable line, whatever the inp
 def add_profile_flags(p: argparse.ArgumentParser, verb: str, default: str) -> None:
     """``--profile``, ``--scale`` and ``--precision`` (None when not given: the profile's value, then
     the engine's); ``verb`` says what the CLI does with the output, ``default`` the profile without one."""
-    from cot_stereo_ros.choices import PRECISIONS
-    from cot_stereo_ros.profiles import PROFILES
-
     p.add_argument("--profile", choices=PROFILES, default=None,
                    help=f"{verb} what disparity_node publishes with this profile (README \"Profiles\"); --scale, "
                         "--precision, --fill-inconsistent, --fuse-sgbm and --fuse-bm given explicitly override it "

@@ -107,28 +107,17 @@ def _storage_kinds(path: Path) -> set[str]:
     return {f.suffix for f in path.iterdir() if f.suffix in (".mcap", ".db3")} or {".dir"}
 
 
-def _mcap_files(bag_paths: Sequence[Path]) -> list[Path] | None:
-    """The MCAP files of the inputs (files, or those in ROS 2 bag folders), or None where any input
-    holds something else."""
-    out: list[Path] = []
-    for p in bag_paths:
-        found = [p] if p.is_file() else sorted(p.glob("*.mcap"))
-        if not found or any(f.suffix != ".mcap" for f in found) or (p.is_dir() and any(p.glob("*.db3"))):
-            return None
-        out.extend(found)
-    return out
-
-
-def _read_cut_mcap(bag_paths: Sequence[Path], why: str, log: Log):
+def _read_cut_mcap(bag_paths: Sequence[Path], kinds: set[str], why: str, log: Log):
     """A ``bags.recover.CutMcapReader`` over the inputs' MCAP files where rosbags cannot open them
-    (a recording cut off, a broken metadata.yaml) but complete messages precede the damage; else None."""
+    (a recording cut off, a broken metadata.yaml) but complete messages precede the damage; else None.
+    ``kinds``: the inputs' storage kinds (``_storage_kinds``): MCAP only, or nothing is tried."""
     from rosbags.typesys import Stores, get_typestore
 
     from .recover import CutMcapReader
 
-    files = _mcap_files(bag_paths)
-    if not files:
+    if kinds != {".mcap"}:
         return None
+    files = [f for p in bag_paths for f in ([p] if p.is_file() else sorted(p.glob("*.mcap")))]
     reader = CutMcapReader(files, get_typestore(Stores.ROS2_JAZZY))
     if not reader.message_count:
         return None
@@ -161,7 +150,7 @@ def open_bags(paths: Sequence[str | Path], log: Log = _stderr):
     except Exception as exc:  # AnyReaderError, or the storage backends' own (sqlite3, struct, yaml...)
         known = isinstance(exc, (AnyReaderError, FileNotFoundError))
         what = _one_line(exc) if known else f"{type(exc).__name__}: {_one_line(exc)}"
-        cut = _read_cut_mcap(bag_paths, what.rstrip("."), log)
+        cut = _read_cut_mcap(bag_paths, kinds, what.rstrip("."), log)
         if cut is not None:
             return cut
         raise BagError(f"{names}: cannot open bag (corrupted or truncated?): {what.rstrip('.')}; {fix}") from None
