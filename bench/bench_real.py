@@ -6,7 +6,13 @@ Groups (each scored on all pixels with ground truth and on the non-occluded ones
   only, so "noc" equals "all" there);
 - ``eth3d``: ``DATA/real_dev/eth3d`` (grey, small disparities; ``mask0nocc.png``);
 - ``middlebury2014Q``: ``DATA/real_dev/middlebury2014Q`` (``mask0nocc.png``);
-- ``motorcycle``: the Middlebury 2014 Motorcycle pair that scikit-image installs (no occlusion mask).
+- ``motorcycle``: the Middlebury 2014 Motorcycle pair that scikit-image installs (no occlusion mask);
+- ``aloe`` (only with ``--opencv-data DIR``): the Middlebury 2006 Aloe pair of OpenCV's sample data
+  (``aloeL.jpg``, ``aloeR.jpg``: JPEG views; ``aloeGT.png``: the left view's disparity, 0 = unknown), a
+  real pair outside the development set, scored at half size (views area-averaged, the truth's
+  every second pixel halved) as the issue's Middlebury 2005/06 check was. Debian ships it:
+  ``apt-get download opencv-doc && dpkg-deb -x opencv-doc_*.deb /tmp/opencv-doc``, then
+  ``--opencv-data /tmp/opencv-doc/usr/share/doc/opencv-doc/examples/data``.
 
 Configurations (``--configs``): ``node`` (what disparity_node publishes with its shipped defaults,
 profile accurate: the two-view pass with the left-right fill and blend, and SGBM's confident
@@ -40,7 +46,7 @@ pixels of a group. The data folder is an argument; it is not part of the reposit
 Usage:
     .venv/bin/python bench/bench_real.py ../shared/data [--checkpoint PATH | --checkpoint NAME=PATH ...]
         [--groups kitti2012,eth3d,middlebury2014Q,motorcycle] [--configs node,nofuse,network,realtime,sgbm]
-        [--fuse-sgbm-config FILE] [--json out.json] [--markdown out.md]
+        [--fuse-sgbm-config FILE] [--opencv-data DIR] [--json out.json] [--markdown out.md]
 """
 from __future__ import annotations
 
@@ -66,12 +72,18 @@ REALTIME_SCALE = 0.8  # README's real-time recipe
 METRICS = (("d1", "D1 %", "{:.2f}"), ("bad2", "bad-2 %", "{:.2f}"), ("epe", "EPE px", "{:.2f}"))
 
 
-def group_folder(data: Path, group: str, scratch: Path) -> Path:
-    """The dataset folder of a group (the Motorcycle pair is written to ``scratch`` first)."""
+def group_folder(data: Path, group: str, scratch: Path, opencv_data: Path | None = None) -> Path:
+    """The dataset folder of a group (the Motorcycle and Aloe pairs are written to ``scratch`` first)."""
     if group == "motorcycle":
         from cot_stereo_ros.datasets.readers import save_motorcycle_folder
 
         return save_motorcycle_folder(scratch / "motorcycle")
+    if group == "aloe":
+        if opencv_data is None:
+            raise ValueError("the aloe group needs --opencv-data DIR (OpenCV's sample data)")
+        from cot_stereo_ros.datasets.readers import save_aloe_folder
+
+        return save_aloe_folder(opencv_data, scratch / "aloe")
     return data / "real_dev" / group
 
 
@@ -150,10 +162,11 @@ def _profile_engine(ckpt: str | None, profile: str, **explicit: Any) -> Any:
 
 
 def run(data: Path, groups: list[str], configs: list[str], checkpoints: dict[str, str | None],
-        log: Callable[[str], Any] = print, fusion: dict[str, Any] | None = None) -> dict[str, Any]:
+        log: Callable[[str], Any] = print, fusion: dict[str, Any] | None = None,
+        opencv_data: Path | None = None) -> dict[str, Any]:
     """Score every runner on every pair of every group; pooled metrics per group and per pair."""
     with tempfile.TemporaryDirectory() as scratch:
-        folders = {g: group_folder(data, g, Path(scratch)) for g in groups}
+        folders = {g: group_folder(data, g, Path(scratch), opencv_data) for g in groups}
         return run_folders(folders, configs, checkpoints, log, fusion)
 
 
@@ -220,24 +233,37 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"comma-separated subset of {','.join(CONFIGS)} (int8 quantises per image size: slow)")
     p.add_argument("--fuse-sgbm-config", metavar="YAML",
                    help="other SGBM fusion settings for node and node_bm, as disparity_node's fuse_sgbm_config")
+    p.add_argument("--opencv-data", type=Path, metavar="DIR",
+                   help="OpenCV's sample data folder (aloeL.jpg, aloeR.jpg, aloeGT.png): adds the aloe group")
     p.add_argument("--json", type=Path, help="write every figure (pooled and per pair) here")
     p.add_argument("--markdown", type=Path, help="write the table here")
     args = p.parse_args(argv)
     groups = [g for g in args.groups.split(",") if g]
+    if args.opencv_data is not None and "aloe" not in groups:
+        groups.append("aloe")
     configs = [c for c in args.configs.split(",") if c]
-    bad = [g for g in groups if g not in GROUPS] + [c for c in configs if c not in CONFIGS
-                                                    and not re.fullmatch(r"realtime(_bm)?@(0\.\d+|1(\.0)?)", c)
-                                                    and not re.fullmatch(r"(node|network)@\d+(\.\d+)?", c)]
+    known = GROUPS + ("aloe",)
+    bad = [g for g in groups if g not in known] + [c for c in configs if c not in CONFIGS
+                                                   and not re.fullmatch(r"realtime(_bm)?@(0\.\d+|1(\.0)?)", c)
+                                                   and not re.fullmatch(r"(node|network)@\d+(\.\d+)?", c)]
     if bad:
-        p.error(f"unknown group/config {bad} (groups: {GROUPS}, configs: {CONFIGS})")
+        p.error(f"unknown group/config {bad} (groups: {known}, configs: {CONFIGS})")
+    if "aloe" in groups and args.opencv_data is None:
+        p.error("the aloe group needs --opencv-data DIR (OpenCV's sample data)")
     checkpoints: dict[str, str | None] = {}
     for spec in args.checkpoint or ["shipped"]:
         name, _, path = spec.rpartition("=") if "=" in spec else (Path(spec).stem, "", spec)
         checkpoints[name] = None if path == "shipped" else path
     from cot_stereo_ros.cli_common import fusion_options
 
-    res = run(args.data, groups, configs, checkpoints, log=lambda s: print(s, file=sys.stderr),
-              fusion=fusion_options(args.fuse_sgbm_config))
+    from cot_stereo_ros.datasets.readers import DatasetError
+
+    try:
+        res = run(args.data, groups, configs, checkpoints, log=lambda s: print(s, file=sys.stderr),
+                  fusion=fusion_options(args.fuse_sgbm_config), opencv_data=args.opencv_data)
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     table = markdown(res)
     print(table)
     if args.json:

@@ -1,6 +1,7 @@
 """Dataset readers: round trips of small files written here, layout detection, clear errors."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -12,6 +13,7 @@ from cot_stereo_ros.datasets.readers import (
     open_folder,
     read_kitti_disparity,
     read_pfm,
+    save_aloe_folder,
     save_motorcycle_folder,
     save_synthetic_folder,
     write_image,
@@ -196,8 +198,6 @@ def test_bad_folders_are_clear_errors(tmp_path):
 
 
 def test_a_pair_of_two_sizes_names_both_files_within_the_folder(tmp_path):
-    import cv2
-
     for side, h in (("left", 24), ("right", 20)):
         (tmp_path / "p" / side).mkdir(parents=True)
         cv2.imwrite(str(tmp_path / "p" / side / "0.png"), np.zeros((h, 32, 3), np.uint8))
@@ -218,3 +218,23 @@ def test_real_motorcycle_pair_reads_as_middlebury(tmp_path):
     assert 5 < p.disp[p.valid].min() and p.disp[p.valid].max() < 100
     m = disparity_metrics(sgbm_disparity(p.left, p.right, num_disp=96), p.disp, p.valid)
     assert m["bad3_all"] < 30  # the truth lines up with the photographs
+
+
+def test_opencv_aloe_sample_is_written_at_half_size_with_its_unknowns(tmp_path):
+    rng = np.random.default_rng(0)
+    src = tmp_path / "data"
+    src.mkdir()
+    left = rng.integers(0, 255, (40, 61, 3), np.uint8)
+    cv2.imwrite(str(src / "aloeL.jpg"), left)
+    cv2.imwrite(str(src / "aloeR.jpg"), np.roll(left, -6, axis=1))
+    truth = np.full((40, 61), 6, np.uint8)
+    truth[:10, :10] = 0  # unknown
+    with pytest.raises(DatasetError, match="no aloeGT.png"):
+        save_aloe_folder(src, tmp_path / "out")
+    cv2.imwrite(str(src / "aloeGT.png"), truth)
+    r = open_folder(save_aloe_folder(src, tmp_path / "out"))
+    assert r.layout == "middlebury" and r.names == ["Aloe"]
+    p = r[0]
+    assert p.left.shape == (20, 30, 3) and p.right.shape == (20, 30, 3)
+    assert not p.valid[:5, :5].any() and p.valid[5:, 5:].all()
+    assert np.all(p.disp[p.valid] == 3.0)  # full-size disparities halved

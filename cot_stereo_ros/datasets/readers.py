@@ -499,9 +499,30 @@ def save_motorcycle_folder(root: str | Path) -> Path:
     return Path(root)
 
 
+def save_aloe_folder(src: str | Path, root: str | Path) -> Path:
+    """Write the Middlebury 2006 "Aloe" pair of OpenCV's sample data (``src``: ``aloeL.jpg``,
+    ``aloeR.jpg``, ``aloeGT.png`` with 0 = unknown; Debian's opencv-doc ships it) at half size as a
+    Middlebury scene folder ``root/Aloe``: views area-averaged, the truth's every second pixel halved."""
+    files = [Path(src) / n for n in ("aloeL.jpg", "aloeR.jpg", "aloeGT.png")]
+    missing = [f.name for f in files if not f.is_file()]
+    if missing:
+        raise DatasetError(f"{src}: no {', '.join(missing)} (not OpenCV's sample data folder?)")
+    left, right = read_image(files[0]), read_image(files[1])
+    truth = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED)
+    if truth is None or truth.ndim != 2 or truth.shape != left.shape[:2] or right.shape != left.shape:
+        raise DatasetError(f"{src}: the Aloe views and truth are not one size")
+    h, w = truth.shape[0] // 2, truth.shape[1] // 2
+    scene = Path(root) / "Aloe"
+    for name, view in (("im0.png", left), ("im1.png", right)):
+        write_image(scene / name, cv2.resize(view[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA))
+    half = truth[: 2 * h: 2, : 2 * w: 2].astype(np.float32) / 2
+    write_pfm(scene / "disp0GT.pfm", np.where(half > 0, half, np.inf).astype(np.float32))
+    return Path(root)
+
+
 __all__: Sequence[str] = (
     "DatasetError", "FolderReader", "StereoPair", "LAYOUTS", "detect_layout", "open_folder", "read_pfm", "write_pfm",
     "read_image", "write_image", "read_kitti_disparity", "read_middlebury_calib", "write_kitti_disparity",
     "save_synthetic_folder",
-    "save_motorcycle_folder",
+    "save_motorcycle_folder", "save_aloe_folder",
 )
