@@ -79,10 +79,10 @@ def group_folder(data: Path, group: str, scratch: Path, opencv_data: Path | None
 
         return save_motorcycle_folder(scratch / "motorcycle")
     if group == "aloe":
-        if opencv_data is None:
-            raise ValueError("the aloe group needs --opencv-data DIR (OpenCV's sample data)")
-        from cot_stereo_ros.datasets.readers import save_aloe_folder
+        from cot_stereo_ros.datasets.readers import DatasetError, save_aloe_folder
 
+        if opencv_data is None:
+            raise DatasetError("the aloe group needs --opencv-data DIR (OpenCV's sample data)")
         return save_aloe_folder(opencv_data, scratch / "aloe")
     return data / "real_dev" / group
 
@@ -248,8 +248,6 @@ def main(argv: list[str] | None = None) -> int:
                                                    and not re.fullmatch(r"(node|network)@\d+(\.\d+)?", c)]
     if bad:
         p.error(f"unknown group/config {bad} (groups: {known}, configs: {CONFIGS})")
-    if "aloe" in groups and args.opencv_data is None:
-        p.error("the aloe group needs --opencv-data DIR (OpenCV's sample data)")
     checkpoints: dict[str, str | None] = {}
     for spec in args.checkpoint or ["shipped"]:
         name, _, path = spec.rpartition("=") if "=" in spec else (Path(spec).stem, "", spec)
