@@ -19,14 +19,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
 import tempfile
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import cv2
 import numpy as np
@@ -474,7 +475,8 @@ class StereoEngine:
                 to_fill = _resize_batch(to_fill.astype(np.uint8), w, h, cv2.INTER_NEAREST).astype(bool)
         if fusing:
             fills = [None] * n if to_fill is None else list(to_fill)
-            labels = [None] * n if segmenting is None else segmenting.result()
+            # the segments are awaited only by the planes, so the matchers' runs overlap their end
+            labels = [None] * n if segmenting is None else [functools.partial(_nth_result, segmenting, i) for i in range(n)]
             fused = [self._fused(d, lf, rf, ok, lab) for d, lf, rf, ok, lab in zip(disp_np, *full, fills, labels)]
             disp_np = np.stack([d for d, _ in fused])
             self.fused_share = float(np.mean([share for _, share in fused]))
@@ -490,15 +492,15 @@ class StereoEngine:
             self._segment_pool = ThreadPoolExecutor(1, thread_name_prefix="segments")
         return self._segment_pool
 
-    def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray,
-               consistent: np.ndarray | None = None, labels: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    def _fused(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray, consistent: np.ndarray | None = None,
+               labels: Callable[[], np.ndarray] | None = None) -> tuple[np.ndarray, float]:
         """``disp`` with the classical matchers' confident matches in their place (``fuse_sgbm``
         first, then ``fuse_bm`` where SGBM is not confident), the pixels neither ``consistent`` nor
         matched filled from their row neighbours (``consistent`` None: ``disp`` is filled already),
         then SGBM's unfiltered match where its census cost is clearly lower than the network's
         (filled) disparity's, then the plane completion (:mod:`.planes`, fitted to the confident
-        matches; ``labels``: the left image's segments if computed already); and the share of
-        pixels the matchers took."""
+        matches; ``labels``: returns the left image's segments, computed meanwhile; None: computed
+        here); and the share of pixels the matchers took."""
         from .confident import bm_confident, proxy_labels, select_by_cost
 
         out, confident = disp, np.zeros(disp.shape, bool)
@@ -514,8 +516,13 @@ class StereoEngine:
             match, chosen = select_by_cost(network, confident, left, right, self.fusion, self.selection)
             out, taken = np.where(chosen, match, out), confident | chosen
         if self.plane_completion:
-            out, _ = complete_planes(out, left, confident, taken, self.planes, labels)
+            out, _ = complete_planes(out, left, confident, taken, self.planes, None if labels is None else labels())
         return out.astype(np.float32, copy=False), float(taken.mean())
+
+
+def _nth_result(future: Future, i: int) -> Any:
+    """Item ``i`` of a future's result (waits for it)."""
+    return future.result()[i]
 
 
 def shipped_fill_order() -> str:

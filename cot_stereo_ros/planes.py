@@ -19,6 +19,7 @@ from typing import Any, Mapping
 
 import cv2
 import numpy as np
+from numba import njit
 
 COORD_UNIT = 100.0  # plane coordinates in hundreds of pixels: the normal equations stay well scaled
 SLOPE_RIDGE = 1e-3  # a pull towards a fronto-parallel plane where the matches hardly span the segment
@@ -90,26 +91,64 @@ def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px
                iterations: int) -> tuple[np.ndarray, np.ndarray]:
     """A robust plane per segment through ``disp`` at the ``mask`` pixels: coefficients (n, 3) of
     ``d = a x + b y + c`` (x, y in units of ``COORD_UNIT`` px) and the residual of each masked pixel
-    (in ``np.nonzero(mask)`` order). All segments are solved at once from their normal equations."""
+    (in ``np.nonzero(mask)`` order). All segments are solved at once from their normal equations;
+    each round of reweighting is one compiled pass over the matches (nine ``np.bincount`` calls and
+    the residuals took about six times as long)."""
     n = int(labels.max()) + 1
     ys, xs = np.nonzero(mask)
     lab, d = labels[ys, xs], disp[ys, xs].astype(np.float64)
-    x, y, one = xs / COORD_UNIT, ys / COORD_UNIT, np.ones(len(xs))
-    weight = one.copy()
-    for _ in range(iterations):  # PlaneConfig: at least one
-        def total(v: np.ndarray) -> np.ndarray:
-            return np.bincount(lab, weights=weight * v, minlength=n)
-
-        a = np.empty((n, 3, 3))
-        a[:, 0, 0], a[:, 1, 1], a[:, 2, 2] = total(x * x) + SLOPE_RIDGE, total(y * y) + SLOPE_RIDGE, total(one) + 1e-9
-        a[:, 0, 1] = a[:, 1, 0] = total(x * y)
-        a[:, 0, 2] = a[:, 2, 0] = total(x)
-        a[:, 1, 2] = a[:, 2, 1] = total(y)
-        b = np.stack([total(x * d), total(y * d), total(d)], axis=1)
-        coef = np.linalg.solve(a, b[..., None])[..., 0]
-        residual = d - (coef[lab, 0] * x + coef[lab, 1] * y + coef[lab, 2])
-        weight = 1.0 / (1.0 + (residual / cauchy_px) ** 2)
+    x, y = xs / COORD_UNIT, ys / COORD_UNIT
+    weight, residual = np.ones(len(xs)), np.empty(len(xs))
+    ridge = np.diag([SLOPE_RIDGE, SLOPE_RIDGE, 1e-9])
+    sums = _normal_sums(lab, x, y, d, weight, n)
+    for i in range(iterations):  # PlaneConfig: at least one
+        coef = np.linalg.solve(sums[:, :9].reshape(n, 3, 3) + ridge, sums[:, 9:, None])[..., 0]
+        sums = _reweigh(lab, x, y, d, coef, cauchy_px, residual, weight, n, i + 1 < iterations)
     return coef, residual
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(s: np.ndarray, k: int, w: float, xi: float, yi: float, di: float) -> None:
+    """Add one match to segment ``k``'s row of the normal equations (see :func:`_normal_sums`)."""
+    wx, wy = w * xi, w * yi
+    s[k, 0] += wx * xi
+    s[k, 1] += wx * yi
+    s[k, 2] += wx
+    s[k, 4] += wy * yi
+    s[k, 5] += wy
+    s[k, 8] += w
+    s[k, 9] += wx * di
+    s[k, 10] += wy * di
+    s[k, 11] += w * di
+
+
+@njit(cache=True, nogil=True)
+def _normal_sums(lab: np.ndarray, x: np.ndarray, y: np.ndarray, d: np.ndarray, weight: np.ndarray,
+                 n: int) -> np.ndarray:
+    """Per segment: the weighted normal matrix of the plane fit (row-major 3x3 over x, y, 1) and its
+    right-hand side (x d, y d, d), as (n, 12)."""
+    s = np.zeros((n, 12))
+    for i in range(len(lab)):
+        _accumulate(s, lab[i], weight[i], x[i], y[i], d[i])
+    s[:, 3], s[:, 6], s[:, 7] = s[:, 1], s[:, 2], s[:, 5]
+    return s
+
+
+@njit(cache=True, nogil=True)
+def _reweigh(lab: np.ndarray, x: np.ndarray, y: np.ndarray, d: np.ndarray, coef: np.ndarray, cauchy_px: float,
+             residual: np.ndarray, weight: np.ndarray, n: int, again: bool) -> np.ndarray:
+    """Each match's residual to its segment's plane and its Cauchy weight, in place; and, if
+    ``again``, the normal sums under the new weights (else zeros), in the same pass."""
+    s = np.zeros((n, 12))
+    for i in range(len(lab)):
+        k = lab[i]
+        r = d[i] - (coef[k, 0] * x[i] + coef[k, 1] * y[i] + coef[k, 2])
+        residual[i] = r
+        weight[i] = 1.0 / (1.0 + (r / cauchy_px) ** 2)
+        if again:
+            _accumulate(s, k, weight[i], x[i], y[i], d[i])
+    s[:, 3], s[:, 6], s[:, 7] = s[:, 1], s[:, 2], s[:, 5]
+    return s
 
 
 def complete_planes(disp: np.ndarray, left: np.ndarray, confident: np.ndarray, keep: np.ndarray,
@@ -126,8 +165,25 @@ def complete_planes(disp: np.ndarray, left: np.ndarray, confident: np.ndarray, k
     matches = np.bincount(lab, minlength=n)
     inliers = np.bincount(lab, weights=(np.abs(residual) < cfg.inlier_px).astype(np.float64), minlength=n)
     holds = (matches >= cfg.min_matches) & (matches >= cfg.min_share * size) & (inliers >= cfg.min_inliers * matches)
-    h, w = disp.shape
-    ys, xs = np.mgrid[0:h, 0:w]
-    plane = (coef[labels, 0] * (xs / COORD_UNIT) + coef[labels, 1] * (ys / COORD_UNIT) + coef[labels, 2])
-    put = holds[labels] & ~keep & (plane > 0) & ~(np.abs(disp - plane) <= cfg.min_gap)
-    return np.where(put, plane, disp).astype(np.float32), put
+    return _put_planes(np.ascontiguousarray(labels), np.ascontiguousarray(disp), np.ascontiguousarray(keep), holds,
+                       coef, cfg.min_gap)
+
+
+@njit(cache=True, nogil=True)
+def _put_planes(labels: np.ndarray, disp: np.ndarray, keep: np.ndarray, holds: np.ndarray, coef: np.ndarray,
+                min_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`complete_planes`' output and mask, pixel by pixel: the segment's plane where it
+    ``holds``, the pixel is not kept, the plane is positive and ``disp`` is more than ``min_gap``
+    from it (or not finite)."""
+    h, w = labels.shape
+    out = np.empty((h, w), np.float32)
+    put = np.zeros((h, w), np.bool_)
+    for yy in range(h):
+        for xx in range(w):
+            k, value = labels[yy, xx], disp[yy, xx]
+            plane = coef[k, 0] * (xx / COORD_UNIT) + coef[k, 1] * (yy / COORD_UNIT) + coef[k, 2]
+            if holds[k] and not keep[yy, xx] and plane > 0 and not abs(value - plane) <= min_gap:
+                out[yy, xx], put[yy, xx] = plane, True
+            else:
+                out[yy, xx] = value
+    return out, put

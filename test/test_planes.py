@@ -76,6 +76,44 @@ def test_fit_planes_recovers_each_segments_plane():
     assert np.abs(residual).max() < 1e-2
 
 
+def irls_plane(x: np.ndarray, y: np.ndarray, d: np.ndarray, cauchy_px: float, iterations: int) -> np.ndarray:
+    """One segment's robust plane, the textbook way: weighted least squares, reweighted by Cauchy."""
+    a, w = np.stack([x, y, np.ones_like(x)], 1), np.ones_like(x)
+    for _ in range(iterations):
+        normal = (a * w[:, None]).T @ a + np.diag([1e-3, 1e-3, 1e-9])  # the fit's ridge
+        coef = np.linalg.solve(normal, (a * w[:, None]).T @ d)
+        w = 1.0 / (1.0 + ((d - a @ coef) / cauchy_px) ** 2)
+    return coef
+
+
+def test_fit_planes_is_each_segments_reweighted_least_squares():
+    rng = np.random.default_rng(3)
+    labels = rng.integers(0, 7, (H, W))  # seven segments, pixels interleaved
+    ys, xs = np.mgrid[0:H, 0:W]
+    disp = 12.0 + 0.1 * xs - 0.05 * ys + labels * 3.0 + rng.normal(0, 0.3, (H, W))
+    disp[rng.random((H, W)) < 0.1] += 25.0  # outliers
+    mask = rng.random((H, W)) < 0.5
+    coef, residual = fit_planes(labels, disp, mask, cauchy_px=2.0, iterations=4)
+    for k in range(7):
+        m = mask & (labels == k)
+        expected = irls_plane(xs[m] / 100.0, ys[m] / 100.0, disp[m], 2.0, 4)
+        np.testing.assert_allclose(coef[k], expected, rtol=1e-9, atol=1e-9)
+    my, mx = np.nonzero(mask)
+    plane = coef[labels[my, mx], 0] * mx / 100.0 + coef[labels[my, mx], 1] * my / 100.0 + coef[labels[my, mx], 2]
+    np.testing.assert_allclose(residual, disp[my, mx] - plane, atol=1e-9)
+
+
+def test_a_pixel_without_a_finite_disparity_takes_its_segments_plane():
+    image, truth = two_regions()
+    confident = np.random.default_rng(2).random((H, W)) < 0.3
+    disp = truth.copy()
+    disp[~confident & (np.arange(W) < W // 2)] = np.nan
+    out, put = complete_planes(disp, image, confident, confident, PlaneConfig.from_dict())
+    assert out.dtype == np.float32 and np.isfinite(out[:, : W // 2 - 3]).all()
+    np.testing.assert_allclose(out[:, : W // 2 - 3], truth[:, : W // 2 - 3], atol=0.05)
+    assert not put[confident].any()
+
+
 def test_segments_follow_colour_at_full_and_half_resolution():
     image, _ = two_regions()
     for resolution in (1.0, 0.5):
