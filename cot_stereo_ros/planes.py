@@ -108,7 +108,7 @@ def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px
 
 
 @njit(cache=True, nogil=True)
-def _accumulate(s: np.ndarray, k: int, w: float, xi: float, yi: float, di: float) -> None:
+def _accumulate(s: np.ndarray, k: int, w: float, xi: float, yi: float, di: float) -> None:  # pragma: no cover - compiled
     """Add one match to segment ``k``'s row of the normal equations (see :func:`_normal_sums`)."""
     wx, wy = w * xi, w * yi
     s[k, 0] += wx * xi
@@ -124,7 +124,7 @@ def _accumulate(s: np.ndarray, k: int, w: float, xi: float, yi: float, di: float
 
 @njit(cache=True, nogil=True)
 def _normal_sums(lab: np.ndarray, x: np.ndarray, y: np.ndarray, d: np.ndarray, weight: np.ndarray,
-                 n: int) -> np.ndarray:
+                 n: int) -> np.ndarray:  # pragma: no cover - compiled
     """Per segment: the weighted normal matrix of the plane fit (row-major 3x3 over x, y, 1) and its
     right-hand side (x d, y d, d), as (n, 12)."""
     s = np.zeros((n, 12))
@@ -136,7 +136,7 @@ def _normal_sums(lab: np.ndarray, x: np.ndarray, y: np.ndarray, d: np.ndarray, w
 
 @njit(cache=True, nogil=True)
 def _reweigh(lab: np.ndarray, x: np.ndarray, y: np.ndarray, d: np.ndarray, coef: np.ndarray, cauchy_px: float,
-             residual: np.ndarray, weight: np.ndarray, n: int, again: bool) -> np.ndarray:
+             residual: np.ndarray, weight: np.ndarray, n: int, again: bool) -> np.ndarray:  # pragma: no cover - compiled
     """Each match's residual to its segment's plane and its Cauchy weight, in place; and, if
     ``again``, the normal sums under the new weights (else zeros), in the same pass."""
     s = np.zeros((n, 12))
@@ -171,7 +171,7 @@ def complete_planes(disp: np.ndarray, left: np.ndarray, confident: np.ndarray, k
 
 @njit(cache=True, nogil=True)
 def _put_planes(labels: np.ndarray, disp: np.ndarray, keep: np.ndarray, holds: np.ndarray, coef: np.ndarray,
-                min_gap: float) -> tuple[np.ndarray, np.ndarray]:
+                min_gap: float) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     """:func:`complete_planes`' output and mask, pixel by pixel: the segment's plane where it
     ``holds``, the pixel is not kept, the plane is positive and ``disp`` is more than ``min_gap``
     from it (or not finite)."""
