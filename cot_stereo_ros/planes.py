@@ -93,7 +93,7 @@ def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px
     ``d = a x + b y + c`` (x, y in units of ``COORD_UNIT`` px) and the residual of each masked pixel
     (in ``np.nonzero(mask)`` order). All segments are solved at once from their normal equations;
     each round of reweighting is one compiled pass over the matches (nine ``np.bincount`` calls and
-    the residuals took about six times as long)."""
+    the residuals took four to six times as long)."""
     n = int(labels.max()) + 1
     ys, xs = np.nonzero(mask)
     lab, d = labels[ys, xs], disp[ys, xs].astype(np.float64)
