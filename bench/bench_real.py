@@ -253,7 +253,6 @@ def main(argv: list[str] | None = None) -> int:
         name, _, path = spec.rpartition("=") if "=" in spec else (Path(spec).stem, "", spec)
         checkpoints[name] = None if path == "shipped" else path
     from cot_stereo_ros.cli_common import fusion_options
-
     from cot_stereo_ros.datasets.readers import DatasetError
 
     try:

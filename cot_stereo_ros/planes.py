@@ -102,6 +102,7 @@ def fit_planes(labels: np.ndarray, disp: np.ndarray, mask: np.ndarray, cauchy_px
     ridge = np.diag([SLOPE_RIDGE, SLOPE_RIDGE, 1e-9])
     sums = _normal_sums(lab, x, y, d, weight, n)
     for i in range(iterations):  # PlaneConfig: at least one
+        sums[:, 3], sums[:, 6], sums[:, 7] = sums[:, 1], sums[:, 2], sums[:, 5]  # the kernels fill the upper half
         coef = np.linalg.solve(sums[:, :9].reshape(n, 3, 3) + ridge, sums[:, 9:, None])[..., 0]
         sums = _reweigh(lab, x, y, d, coef, cauchy_px, residual, weight, n, i + 1 < iterations)
     return coef, residual
@@ -125,12 +126,11 @@ def _accumulate(s: np.ndarray, k: int, w: float, xi: float, yi: float, di: float
 @njit(cache=True, nogil=True)
 def _normal_sums(lab: np.ndarray, x: np.ndarray, y: np.ndarray, d: np.ndarray, weight: np.ndarray,
                  n: int) -> np.ndarray:  # pragma: no cover - compiled
-    """Per segment: the weighted normal matrix of the plane fit (row-major 3x3 over x, y, 1) and its
-    right-hand side (x d, y d, d), as (n, 12)."""
+    """Per segment: the weighted normal matrix of the plane fit (row-major 3x3 over x, y, 1; its upper
+    half only) and its right-hand side (x d, y d, d), as (n, 12)."""
     s = np.zeros((n, 12))
     for i in range(len(lab)):
         _accumulate(s, lab[i], weight[i], x[i], y[i], d[i])
-    s[:, 3], s[:, 6], s[:, 7] = s[:, 1], s[:, 2], s[:, 5]
     return s
 
 
@@ -147,7 +147,6 @@ def _reweigh(lab: np.ndarray, x: np.ndarray, y: np.ndarray, d: np.ndarray, coef:
         weight[i] = 1.0 / (1.0 + (r / cauchy_px) ** 2)
         if again:
             _accumulate(s, k, weight[i], x[i], y[i], d[i])
-    s[:, 3], s[:, 6], s[:, 7] = s[:, 1], s[:, 2], s[:, 5]
     return s
 
 
