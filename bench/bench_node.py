@@ -165,7 +165,7 @@ def _measure(engine, args: argparse.Namespace, profile: str | None = None) -> di
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from cot_stereo_ros.ros.node import DisparityNode
+    from cot_stereo_ros.ros.node import DisparityNode, node_executor
 
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
@@ -176,7 +176,7 @@ def _measure(engine, args: argparse.Namespace, profile: str | None = None) -> di
         overrides += [Parameter(f"qos_overrides./{s}/image_rect.subscription.reliability", value="reliable")
                       for s in ("left", "right")]
     node = DisparityNode(engine=engine, context=ctx, parameter_overrides=overrides)
-    ex = MultiThreadedExecutor(num_threads=2, context=ctx)
+    ex = node_executor(ctx) if args.executor == "node" else MultiThreadedExecutor(num_threads=2, context=ctx)
     ex.add_node(node)
     threading.Thread(target=ex.spin, daemon=True).start()
     cmd = [sys.executable, __file__, "--probe", "--frames", str(args.frames), "--warmup", str(args.warmup),
@@ -225,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dds-profile", default="shipped",
                     help="FASTRTPS_DEFAULT_PROFILES_FILE of both processes: 'shipped' (config/fastdds_large_images.xml, "
                          "shared memory: what the README tells users), 'none' (Fast DDS defaults, UDP) or a path")
+    ap.add_argument("--executor", default="node", choices=["node", "multi"],
+                    help="what spins the node: 'node', the executor disparity_node spins (ros.node.node_executor, "
+                         "single-threaded); 'multi', rclpy's MultiThreadedExecutor with 2 threads (for comparison)")
     ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.probe:

@@ -96,10 +96,9 @@ def run_node(data: Path, cache: str, adapt: bool, minutes: float, segment_s: flo
     import subprocess
 
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from cot_stereo_ros.ros.node import DisparityNode
+    from cot_stereo_ros.ros.node import DisparityNode, node_executor
 
     os.environ.update(_dds_env())
     ctx = rclpy.context.Context()
@@ -108,7 +107,7 @@ def run_node(data: Path, cache: str, adapt: bool, minutes: float, segment_s: flo
     if save is not None:
         params.append(Parameter("adapt.save_path", value=str(save)))
     node = DisparityNode(context=ctx, parameter_overrides=params)
-    executor = MultiThreadedExecutor(num_threads=2, context=ctx)
+    executor = node_executor(ctx)
     executor.add_node(node)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()

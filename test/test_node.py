@@ -16,7 +16,6 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2  # noqa: E402
@@ -25,7 +24,7 @@ from stereo_msgs.msg import DisparityImage  # noqa: E402
 from cot_stereo_ros.codec import decode_image, encode_compressed, encode_image  # noqa: E402
 from cot_stereo_ros.geometry import StereoRig  # noqa: E402
 from cot_stereo_ros.ros.messages import camera_info_msg, compressed_msg, image_msg, make_header  # noqa: E402
-from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError  # noqa: E402
+from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError, node_executor  # noqa: E402
 
 H, W = 32, 64
 F, B = 40.0, 0.25
@@ -98,7 +97,7 @@ class Harness:
             self.probe.create_subscription(types[n], n, self._store(n), RELIABLE)
         self.diagnostics: list[DiagnosticArray] = []
         self.probe.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
-        self.executor = MultiThreadedExecutor(num_threads=2, context=ctx)
+        self.executor = node_executor(ctx)
         self.executor.add_node(self.node)
         self.executor.add_node(self.probe)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)

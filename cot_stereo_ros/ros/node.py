@@ -39,6 +39,7 @@ from typing import Any, Callable
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
@@ -669,6 +670,15 @@ class DisparityNode(Node):
         self.stop_worker()
         self.stop_learner()
         super().destroy_node()
+
+
+def node_executor(context: Any | None = None) -> SingleThreadedExecutor:
+    """The executor ``disparity_node`` spins (and everything that hosts the node in a process: the
+    replay, the benchmarks, the tests). Single-threaded: the callbacks only match stamps and cache
+    camera_info, and inference runs on the node's worker thread. rclpy's MultiThreadedExecutor is
+    avoided on purpose: with it, full-size images reach the callbacks hundreds of milliseconds late
+    (rclpy 7.1, a known problem of that executor, ros2/rclpy#1452; docs/BENCHMARKS.md, "Node")."""
+    return SingleThreadedExecutor(context=context)
 
 
 def _sensor_qos() -> QoSProfile:

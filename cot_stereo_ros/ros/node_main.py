@@ -44,14 +44,14 @@ def main(argv: list[str] | None = None) -> int:
     parse_args(argv)
 
     import rclpy  # noqa: PLC0415  (after parsing: --help stays fast)
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
 
     from cot_stereo_ros.config import ConfigError
-    from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError
+    from cot_stereo_ros.ros.node import DisparityNode, NodeConfigError, node_executor
 
     rclpy.init(args=["disparity_node", *argv])
     node = None
-    executor = SingleThreadedExecutor()  # callbacks are light; inference runs on the node's worker thread
+    executor = node_executor()
     try:
         try:
             node = DisparityNode()

@@ -12,7 +12,6 @@ from typing import Any, Iterable
 
 import numpy as np
 import rclpy
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -20,6 +19,7 @@ from stereo_msgs.msg import DisparityImage
 
 from cot_stereo_ros.codec import encode_image
 from cot_stereo_ros.ros.messages import camera_info_msg, image_msg, make_header
+from cot_stereo_ros.ros.node import node_executor
 
 OUTPUT_TYPES = {"disparity": DisparityImage, "occlusion": Image, "depth": Image, "points2": PointCloud2,
                 "disparity_image": Image}
@@ -45,7 +45,7 @@ class StereoReplay:
         for name in outputs:
             self.received[name] = {}
             self.probe.create_subscription(OUTPUT_TYPES[name], name, self._store(name), _RELIABLE)
-        self.executor = MultiThreadedExecutor(num_threads=2, context=context)
+        self.executor = node_executor(context)
         for n in (*nodes, self.probe):
             self.executor.add_node(n)
         self._thread = threading.Thread(target=self.executor.spin, name="stereo_replay", daemon=True)
