@@ -172,6 +172,7 @@ def _measure(engine, args: argparse.Namespace, profile: str | None = None) -> di
     overrides = [Parameter("warn_throttle_seconds", value=60.0)]
     if profile is not None:
         overrides.append(Parameter("profile", value=profile))
+        overrides += [Parameter(name, value=value) for name, value in args.node_param]
     if args.reliable:  # best effort loses fragments of large images over UDP (Fast DDS, no shared memory)
         overrides += [Parameter(f"qos_overrides./{s}/image_rect.subscription.reliability", value="reliable")
                       for s in ("left", "right")]
@@ -198,6 +199,16 @@ def _measure(engine, args: argparse.Namespace, profile: str | None = None) -> di
     out["dropped_busy"] = stats["dropped_busy"]
     out["no_camera_info"] = stats.get("no_camera_info", 0)
     return out
+
+
+def _node_param(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of ``--node-param``: the value as YAML reads it (0.6 a float, fp32 a string)."""
+    import yaml
+
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    return name, yaml.safe_load(value)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -228,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--executor", default="node", choices=["node", "multi"],
                     help="what spins the node: 'node', the executor disparity_node spins (ros.node.node_executor, "
                          "single-threaded); 'multi', rclpy's MultiThreadedExecutor with 2 threads (for comparison)")
+    ap.add_argument("--node-param", action="append", default=[], type=_node_param, metavar="NAME=VALUE",
+                    help="a parameter of the profiles' nodes (repeatable; the value read as YAML), e.g. precision=fp32")
     ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.probe:
@@ -260,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr, flush=True)
     print(f"\n{args.width}x{args.height} rgb8 pairs, {platform.machine()}, {os.cpu_count()} CPUs, scale {args.scale:g}, "
           f"up to {args.frames} latency samples, sustained window >= {args.seconds:g} s at {args.input_hz:g} Hz "
-          f"input; precision {args.precision}; DDS profile {args.dds_profile}; "
+          f"input; precision {args.precision}; DDS profile {args.dds_profile}; executor {args.executor}; "
+          f"profiles' node parameters {dict(args.node_param) or 'none'}; "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
           f"load average {load0:.1f} at start, "
           f"{os.getloadavg()[0]:.1f} at end\n")
