@@ -202,13 +202,13 @@ def _measure(engine, args: argparse.Namespace, profile: str | None = None) -> di
 
 
 def _node_param(text: str) -> tuple[str, object]:
-    """``NAME=VALUE`` of ``--node-param``: the value as YAML reads it (0.6 a float, fp32 a string)."""
-    import yaml
+    """``NAME=VALUE`` of ``--node-param`` (a ROS parameter name, dots and all; the value as ``--set`` reads it)."""
+    from cot_stereo_ros.config import parse_value
 
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
-    return name, yaml.safe_load(value)
+    return name, parse_value(value)
 
 
 def main(argv: list[str] | None = None) -> int:

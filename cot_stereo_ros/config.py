@@ -83,11 +83,17 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         *parents, leaf = key.split(".")
         for p in parents:
             node = node.setdefault(p, {})
-        value = yaml.safe_load(raw)
-        if isinstance(value, str) and _EXPONENT.match(value.strip()):
-            value = float(value)  # YAML 1.1 reads 1e-4 (no dot) as a string
-        node[leaf] = value
+        node[leaf] = parse_value(raw)
     return out
+
+
+def parse_value(raw: str) -> Any:
+    """A command-line value as YAML reads it (``0.6`` a float, ``fp32`` a string, ``[1, 2]`` a list),
+    and ``1e-4`` a float too (YAML 1.1 reads an exponent without a dot as a string)."""
+    value = yaml.safe_load(raw)
+    if isinstance(value, str) and _EXPONENT.match(value.strip()):
+        value = float(value)
+    return value
 
 
 def load_config(name: str, user_file: str | Path | None = None, overrides: Iterable[str] = ()) -> dict[str, Any]:
